@@ -1,0 +1,58 @@
+"""The one ``promptservo`` command.
+
+Each room that offers commands has a ``services/<room>/cli.py`` with ``register(subparsers)``.
+Registration only declares arguments; handlers import their heavy dependencies when they run,
+so ``promptservo --help`` and the gateway's commands never import torch.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import importlib.util
+import sys
+from collections.abc import Sequence
+
+from services import __version__
+
+ROOMS = ("segmenter", "composer", "servo", "sim", "gateway", "bus", "launcher")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="promptservo",
+        description=(
+            "Prompt-driven uncalibrated visual servoing: segment what a prompt refers to with "
+            "CLIPUNetr, compose geometric constraints from the mask, and servo an arm with a "
+            "Broyden-estimated Jacobian. Run `promptservo COMMAND --help` for each command."
+        ),
+    )
+    parser.add_argument("--version", action="version", version=f"promptservo {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for room in ROOMS:
+        name = f"services.{room}.cli"
+        if importlib.util.find_spec(f"services.{room}") is None:
+            continue
+        if importlib.util.find_spec(name) is None:
+            continue
+        importlib.import_module(name).register(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        return 130
+    except CliError as exc:
+        print(f"promptservo {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+class CliError(Exception):
+    """An error a user can fix; printed without a traceback."""
+
+
+if __name__ == "__main__":
+    sys.exit(main())
