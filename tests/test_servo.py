@@ -1,0 +1,406 @@
+"""Broyden UIBVS and the analytic reference on synthetic plants (no simulator, no I/O)."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from services.servo import (
+    AdaptiveGain,
+    AnalyticController,
+    Command,
+    ControllerConfig,
+    ControllerState,
+    UIBVSController,
+    broyden_update,
+    condition_number,
+    dls_solve,
+    jacobian_from_probes,
+)
+
+Plant = Callable[[np.ndarray], np.ndarray | None]
+
+S = ControllerState
+
+
+def run(controller, plant: Plant, q0: np.ndarray, max_iter: int = 500) -> list[Command]:
+    """Closed loop with a perfect position-controlled arm: q_next = q_cmd."""
+    q = np.asarray(q0, dtype=float)
+    history: list[Command] = []
+    for _ in range(max_iter):
+        cmd = controller.step(plant(q), q)
+        history.append(cmd)
+        if cmd.done:
+            break
+        q = cmd.q_cmd
+    return history
+
+
+def well_conditioned(seed: int, m: int = 3, n: int = 3, scale: float = 300.0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    while True:
+        A = rng.normal(0.0, scale, (m, n))
+        if condition_number(A) < 20:
+            return A
+
+
+# ------------------------------------------------------------------- a mildly nonlinear plant
+
+LINKS = np.array([1.0, 0.8, 0.5])
+PX_PER_M = 200.0
+PAR_SCALE = 80.0  # W/4 for a 320 px wide image
+
+
+def arm_features(q: np.ndarray) -> np.ndarray:
+    """Image position (u, v) of a 3-link planar arm's tip seen by a fixed camera, and its angle."""
+    angles = np.cumsum(q)
+    x = float(LINKS @ np.cos(angles))
+    y = float(LINKS @ np.sin(angles))
+    return np.array([160.0 + PX_PER_M * x, 120.0 - PX_PER_M * y, angles[-1]])
+
+
+def arm_error(q: np.ndarray, q_star: np.ndarray) -> np.ndarray:
+    f, g = arm_features(q), arm_features(q_star)
+    return np.array([f[0] - g[0], f[1] - g[1], PAR_SCALE * math.sin(f[2] - g[2])])
+
+
+def arm_jacobian(q: np.ndarray, q_star: np.ndarray) -> np.ndarray:
+    angles = np.cumsum(q)
+    J = np.zeros((3, 3))
+    for j in range(3):
+        J[0, j] = -PX_PER_M * float(LINKS[j:] @ np.sin(angles[j:]))
+        J[1, j] = -PX_PER_M * float(LINKS[j:] @ np.cos(angles[j:]))
+    J[2, :] = PAR_SCALE * math.cos(angles[-1] - float(np.sum(q_star)))
+    return J
+
+
+Q0 = np.array([0.3, 0.9, -0.6])
+Q_STAR = np.array([0.7, 0.4, -0.2])
+
+
+# --------------------------------------------------------------------------- Broyden update
+
+
+def test_broyden_update_is_pure_and_satisfies_the_secant_condition() -> None:
+    rng = np.random.default_rng(1)
+    J = rng.normal(size=(3, 4))
+    before = J.copy()
+    dq, de = rng.normal(size=4), rng.normal(size=3)
+    J1 = broyden_update(J, dq, de, lam=1.0, eps=0.0)
+    np.testing.assert_array_equal(J, before)
+    np.testing.assert_allclose(J1 @ dq, de, atol=1e-12)
+    # only the dq direction changes
+    v = np.linalg.svd(dq[None, :])[2][1:]  # basis of dq's orthogonal complement
+    np.testing.assert_allclose(J1 @ v.T, J @ v.T, atol=1e-12)
+
+
+def test_broyden_update_rejects_bad_shapes_and_lambda() -> None:
+    with pytest.raises(ValueError, match="joints"):
+        broyden_update(np.zeros((2, 3)), np.zeros(2), np.zeros(2))
+    with pytest.raises(ValueError, match="lam"):
+        broyden_update(np.zeros((2, 2)), np.ones(2), np.ones(2), lam=0.0)
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 10_000), m=st.integers(1, 4), n=st.integers(1, 4))
+def test_repeated_broyden_updates_recover_a_linear_map(seed: int, m: int, n: int) -> None:
+    rng = np.random.default_rng(seed)
+    A = rng.normal(0.0, 100.0, (m, n))
+    J_full = np.zeros((m, n))
+    J_slow = np.zeros((m, n))
+    for _ in range(60 * n):
+        dq = rng.normal(0.0, 0.05, n)
+        J_full = broyden_update(J_full, dq, A @ dq, lam=1.0)
+    for _ in range(60):
+        dq = rng.normal(0.0, 0.05, n)
+        J_slow = broyden_update(J_slow, dq, A @ dq, lam=0.05)
+    assert np.linalg.norm(J_full - A) < 1e-6 * np.linalg.norm(A)
+    # the paper's lambda: the error shrinks, slowly
+    err = np.linalg.norm(J_slow - A) / np.linalg.norm(A)
+    assert err < 0.9
+    assert err > 1e-3
+
+
+def test_jacobian_from_probes_is_exact_with_drifting_joints() -> None:
+    rng = np.random.default_rng(2)
+    A = rng.normal(size=(2, 3))
+    D = np.diag([0.08, -0.09, 0.07]) + rng.normal(0.0, 0.005, (3, 3))
+    np.testing.assert_allclose(jacobian_from_probes(D, A @ D), A, atol=1e-12)
+    with pytest.raises(ValueError, match="did not move"):
+        jacobian_from_probes(np.diag([0.1, 0.0, 0.1]), np.zeros((2, 3)))
+
+
+def test_dls_is_pseudo_inverse_without_damping_and_bounded_with_it() -> None:
+    rng = np.random.default_rng(3)
+    J = rng.normal(size=(2, 3))
+    e = rng.normal(size=2)
+    np.testing.assert_allclose(dls_solve(J, e, 0.0), np.linalg.pinv(J) @ e, atol=1e-12)
+    singular = np.array([[1.0, 0.0], [0.0, 1e-9]])
+    x = dls_solve(singular, np.array([0.0, 1.0]), 1e-2)
+    assert np.all(np.isfinite(x)) and np.linalg.norm(x) < 1.0 / (2 * 1e-2) + 1e-9
+
+
+def test_adaptive_gain_follows_visp() -> None:
+    g = AdaptiveGain(at_zero=0.9, at_infinity=0.3, slope_at_zero=0.06)
+    assert g(0.0) == pytest.approx(0.9)
+    assert g(1e6) == pytest.approx(0.3)
+    h = 1e-6
+    assert (g(h) - g(0.0)) / h == pytest.approx(-0.06, rel=1e-4)
+    with pytest.raises(ValueError):
+        AdaptiveGain(at_zero=0.1, at_infinity=0.3)
+
+
+# --------------------------------------------------------------------------- convergence
+
+
+def test_linear_plant_probes_then_servos_then_converges() -> None:
+    A = well_conditioned(0)
+    q_star = np.array([0.3, -0.2, 0.5])
+    ctrl = UIBVSController()
+    hist = run(ctrl, lambda q: A @ (q - q_star), np.zeros(3))
+    states = [c.state for c in hist]
+    assert states[:6] == [S.PROBING] * 6  # 3 joints x (out, back)
+    assert states[-1] is S.CONVERGED
+    assert set(states[6:-1]) == {S.SERVOING}
+    # probing a linear plant gives the exact Jacobian
+    assert ctrl.jacobian is not None
+    np.testing.assert_allclose(ctrl.jacobian, A, rtol=0.05)
+    # default probe is 5 degrees, joint by joint, and moves back
+    np.testing.assert_allclose(hist[0].q_cmd, [math.radians(5), 0, 0])
+    np.testing.assert_allclose(hist[1].q_cmd, [0, 0, 0])
+    assert np.linalg.norm(A @ (hist[-1].q_cmd - q_star)) <= ctrl.config.tolerance
+
+
+def test_nonlinear_plant_converges_and_analytic_is_not_slower() -> None:
+    plant = lambda q: arm_error(q, Q_STAR)  # noqa: E731
+    broyden = run(UIBVSController(), plant, Q0)
+    analytic = run(AnalyticController(lambda q: arm_jacobian(q, Q_STAR)), plant, Q0)
+    assert broyden[-1].state is S.CONVERGED, broyden[-1].reason
+    assert analytic[-1].state is S.CONVERGED, analytic[-1].reason
+    assert len(analytic) <= len(broyden)
+    assert analytic[-1].diagnostics.servo_steps <= broyden[-1].diagnostics.servo_steps + 2
+    assert any(c.diagnostics.updated for c in broyden)  # Broyden did refine J on the way
+    for hist in (broyden, analytic):
+        assert np.linalg.norm(arm_error(hist[-1].q_cmd, Q_STAR)) <= 2.0
+
+
+def test_converges_with_measurement_noise() -> None:
+    rng = np.random.default_rng(4)
+    plant = lambda q: arm_error(q, Q_STAR) + rng.normal(0.0, 0.3, 3)  # noqa: E731
+    hist = run(UIBVSController(ControllerConfig(tolerance=3.0)), plant, Q0)
+    assert hist[-1].state is S.CONVERGED, hist[-1].reason
+
+
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 10_000), m=st.integers(1, 3))
+def test_converges_on_random_linear_plants(seed: int, m: int) -> None:
+    rng = np.random.default_rng(seed)
+    A = well_conditioned(seed, m=m, n=3)
+    q_star = rng.uniform(-0.6, 0.6, 3)
+    hist = run(UIBVSController(), lambda q: A @ (q - q_star), np.zeros(3))
+    assert hist[-1].state is S.CONVERGED, hist[-1].reason
+    ref = run(AnalyticController(lambda q: A), lambda q: A @ (q - q_star), np.zeros(3))
+    assert len(ref) <= len(hist)
+
+
+# --------------------------------------------------------------------------- guards
+
+
+def test_target_lost_after_consecutive_missing_frames() -> None:
+    A = well_conditioned(5)
+    ctrl = UIBVSController(ControllerConfig(max_missing=3))
+    q = np.zeros(3)
+    for _ in range(8):  # probe, then servo a little
+        q = ctrl.step(A @ (q - 0.4), q).q_cmd
+    assert ctrl.state is S.SERVOING
+    cmd = ctrl.step(None, q)
+    assert cmd.state is S.SERVOING and "missing (1/3)" in cmd.reason
+    np.testing.assert_array_equal(cmd.q_cmd, q)  # holds still
+    ctrl.step(None, q)
+    ctrl.step(A @ (q - 0.4), q)  # a good frame resets the count
+    ctrl.step(None, q)
+    assert ctrl.state is S.SERVOING
+    ctrl.step(None, q)
+    cmd = ctrl.step(None, q)
+    assert cmd.state is S.TARGET_LOST and "3 consecutive" in cmd.reason
+    assert ctrl.step(A @ (q - 0.4), q).state is S.TARGET_LOST  # terminal until reset
+    ctrl.reset()
+    assert ctrl.state is S.PROBING
+
+
+def test_missing_frame_during_probing_holds_the_probe() -> None:
+    A = well_conditioned(6)
+    ctrl = UIBVSController()
+    q = np.zeros(3)
+    first = ctrl.step(A @ (q - 0.2), q)
+    held = ctrl.step(None, q)
+    np.testing.assert_array_equal(held.q_cmd, first.q_cmd)
+    assert held.state is S.PROBING
+    hist = run(ctrl, lambda q: A @ (q - 0.2), first.q_cmd)
+    assert hist[-1].state is S.CONVERGED  # the probe still completes
+
+
+def test_error_jump_is_target_lost() -> None:
+    A = well_conditioned(7)
+    ctrl = UIBVSController()
+    q = np.zeros(3)
+    for _ in range(9):
+        q = ctrl.step(A @ (q - 0.5), q).q_cmd
+    assert ctrl.state is S.SERVOING
+    cmd = ctrl.step(A @ (q - 0.5) + np.array([400.0, 0.0, 0.0]), q)  # another object
+    assert cmd.state is S.TARGET_LOST and "jumped" in cmd.reason
+
+
+def test_joint_limits_and_step_clamp_are_respected() -> None:
+    A = well_conditioned(8)
+    q_star = np.array([0.9, -0.2, 0.4])  # joint 0's goal is beyond its limit
+    cfg = ControllerConfig(q_min=(-0.5, -1.0, -1.0), q_max=(0.5, 1.0, 1.0), max_step=0.05)
+    ctrl = UIBVSController(cfg)
+    hist = run(ctrl, lambda q: A @ (q - q_star), np.array([0.48, 0.0, 0.0]))
+    lo, hi = np.array(cfg.q_min), np.array(cfg.q_max)
+    for cmd in hist:
+        assert np.all(cmd.q_cmd >= lo - 1e-12) and np.all(cmd.q_cmd <= hi + 1e-12)
+        if cmd.state is S.SERVOING:
+            assert np.max(np.abs(cmd.dq)) <= cfg.max_step + 1e-12
+    # joint 0 probes downward (not enough room up) and the unreachable goal ends in failure
+    assert hist[0].q_cmd[0] == pytest.approx(0.48 - math.radians(5))
+    assert hist[-1].state is S.FAILED
+    assert "joints at a limit: [0]" in hist[-1].reason
+
+
+def test_reprobes_on_ill_conditioned_initial_jacobian() -> None:
+    A = well_conditioned(9)
+    bad = np.array([[1.0, 1.0, 1.0], [1.0, 1.0, 1.0 + 1e-9], [2.0, 2.0, 2.0]])
+    ctrl = UIBVSController(initial_jacobian=bad)
+    assert ctrl.state is S.SERVOING
+    q = np.zeros(3)
+    cmd = ctrl.step(A @ (q - 0.3), q)
+    assert cmd.state is S.PROBING and "ill-conditioned" in cmd.reason
+    hist = run(ctrl, lambda q: A @ (q - 0.3), cmd.q_cmd)
+    assert hist[-1].state is S.CONVERGED
+    assert condition_number(ctrl.jacobian) < 100
+
+
+def test_good_initial_jacobian_skips_probing() -> None:
+    A = well_conditioned(10)
+    hist = run(UIBVSController(initial_jacobian=A), lambda q: A @ (q - 0.3), np.zeros(3))
+    assert S.PROBING not in {c.state for c in hist}
+    assert hist[-1].state is S.CONVERGED
+
+
+def _servo_until_steady(ctrl: UIBVSController, A: np.ndarray, q_star: float) -> tuple:
+    q = np.zeros(3)
+    cmd = ctrl.step(A @ (q - q_star), q)
+    while cmd.state is S.PROBING or cmd.diagnostics.servo_steps < 2:
+        q = cmd.q_cmd
+        cmd = ctrl.step(A @ (q - q_star), q)
+    return q, A @ (q - q_star), cmd
+
+
+def _singular_secant(J: np.ndarray, dq: np.ndarray, seed: int) -> np.ndarray:
+    """An error change ``J w`` with ``w`` orthogonal to ``dq``: the lam = 1 update then maps
+    ``dq - w`` to zero, i.e. the new J is exactly singular."""
+    w = np.random.default_rng(seed).normal(size=dq.size)
+    w -= (w @ dq) / (dq @ dq) * dq
+    w *= np.linalg.norm(dq) / np.linalg.norm(w)
+    return J @ w
+
+
+@pytest.mark.parametrize("policy", ["reprobe", "restore"])
+def test_ill_conditioned_broyden_update_reprobes_or_restores(policy: str) -> None:
+    A = well_conditioned(11)
+    cfg = ControllerConfig(broyden_lambda=1.0, jump_threshold=None, on_ill_conditioned=policy)
+    ctrl = UIBVSController(cfg)
+    q, e, cmd = _servo_until_steady(ctrl, A, 0.3)
+    J_before = ctrl.jacobian
+    assert J_before is not None
+    de = _singular_secant(J_before, cmd.dq, seed=0)
+    out = ctrl.step(e + de, cmd.q_cmd)
+    if policy == "reprobe":
+        assert out.state is S.PROBING
+        assert "re-probing (1/2): Broyden update made J ill-conditioned" in out.reason
+        hist = run(ctrl, lambda q: A @ (q - 0.3), out.q_cmd)
+        assert hist[-1].state is S.CONVERGED
+    else:
+        assert out.state is S.SERVOING and "kept the last good J" in out.reason
+        np.testing.assert_array_equal(ctrl.jacobian, J_before)
+        assert not out.diagnostics.updated
+
+
+def test_divergence_reprobes_then_fails() -> None:
+    """The plant's sign flips after probing: |e| grows, J is re-estimated and servoing recovers;
+    without a re-probe budget it fails."""
+    A = well_conditioned(12)
+
+    def flipping_plant() -> Plant:
+        calls = {"n": 0}
+
+        def plant(q: np.ndarray) -> np.ndarray:
+            calls["n"] += 1
+            sign = 1.0 if calls["n"] <= 6 else -1.0
+            return sign * (A @ (q - 0.3))
+
+        return plant
+
+    cfg = ControllerConfig(max_reprobes=1, jump_threshold=None)
+    hist = run(UIBVSController(cfg), flipping_plant(), np.zeros(3))
+    assert any("re-probing (1/1): diverging" in c.reason for c in hist)
+    assert hist[-1].state is S.CONVERGED
+
+    cfg = ControllerConfig(max_reprobes=0, jump_threshold=None)
+    hist = run(UIBVSController(cfg), flipping_plant(), np.zeros(3))
+    assert hist[-1].state is S.FAILED and "diverging" in hist[-1].reason
+
+
+def test_step_budget_fails_with_reason() -> None:
+    A = well_conditioned(13)
+    hist = run(UIBVSController(ControllerConfig(max_steps=8)), lambda q: A @ (q - 0.5), np.zeros(3))
+    assert hist[-1].state is S.FAILED and "within 8 steps" in hist[-1].reason
+    assert len(hist) == 9
+
+
+def test_joint_that_does_not_move_fails_probing() -> None:
+    A = well_conditioned(14)
+    ctrl = UIBVSController()
+    q = np.zeros(3)
+    for _ in range(10):
+        cmd = ctrl.step(A @ q, q)
+        if cmd.done:
+            break
+        q = cmd.q_cmd.copy()
+        q[1] = 0.0  # joint 1 is stuck
+    assert cmd.state is S.FAILED and "joint 1 did not move" in cmd.reason
+
+
+def test_input_validation() -> None:
+    ctrl = UIBVSController()
+    ctrl.step(np.zeros(2), np.zeros(3))
+    with pytest.raises(ValueError, match="components"):
+        ctrl.step(np.zeros(3), np.zeros(3))
+    with pytest.raises(ValueError, match="joints"):
+        ctrl.step(np.zeros(2), np.zeros(2))
+    with pytest.raises(ValueError, match="non-finite"):
+        ctrl.step(np.array([np.nan, 0.0]), np.zeros(3))
+    with pytest.raises(ValueError, match="q_min"):
+        UIBVSController(ControllerConfig(q_min=(0.0,), q_max=(1.0,))).step(np.zeros(1), np.zeros(2))
+    with pytest.raises(ValueError, match="gain"):
+        ControllerConfig(gain=0.0)
+    with pytest.raises(ValueError, match="expected"):
+        AnalyticController(lambda q: np.zeros((2, 2))).step(np.zeros(2), np.zeros(3))
+
+
+def test_adaptive_gain_rises_near_the_goal() -> None:
+    plant = lambda q: arm_error(q, Q_STAR)  # noqa: E731
+    cfg = ControllerConfig(adaptive_gain=AdaptiveGain())
+    hist = run(UIBVSController(cfg), plant, Q0)
+    assert hist[-1].state is S.CONVERGED, hist[-1].reason
+    servo = [c.diagnostics for c in hist if c.state is S.SERVOING]
+    pairs = sorted((d.error_norm, d.gain) for d in servo)
+    gains = [g for _, g in pairs]
+    assert gains == sorted(gains, reverse=True)  # smaller error, larger gain
+    assert gains[0] > 0.6 and gains[-1] < 0.35
