@@ -1,0 +1,140 @@
+"""Small building blocks shared by the decoders (UNETR/BASNet/CLIPSeg style)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+def instance_norm(channels: int) -> nn.GroupNorm:
+    """Affine instance norm (the release's norm), as ``GroupNorm(C, C)``.
+
+    One group per channel normalises each sample's channel over H x W, exactly InstanceNorm2d
+    with ``affine=True``; PyTorch's CPU GroupNorm kernel is ~4x faster than InstanceNorm2d
+    (which runs batch_norm on a reshaped copy) and keeps channels-last tensors channels-last.
+    """
+    return nn.GroupNorm(channels, channels)
+
+
+class ConvNormAct(nn.Sequential):
+    """3x3 conv -> InstanceNorm -> LeakyReLU, the UNETR unit (norm as in the release)."""
+
+    def __init__(
+        self, cin: int, cout: int, kernel_size: int = 3, negative_slope: float = 0.01
+    ) -> None:
+        super().__init__(
+            nn.Conv2d(cin, cout, kernel_size, padding=kernel_size // 2, bias=False),
+            instance_norm(cout),
+            nn.LeakyReLU(negative_slope, inplace=True),
+        )
+
+
+class ResConvBlock(nn.Module):
+    """UNETR's residual unit: two 3x3 conv+norm, a 1x1 projection when widths differ."""
+
+    def __init__(self, cin: int, cout: int, negative_slope: float = 0.01) -> None:
+        super().__init__()
+        self.conv1 = nn.Conv2d(cin, cout, 3, padding=1, bias=False)
+        self.norm1 = instance_norm(cout)
+        self.conv2 = nn.Conv2d(cout, cout, 3, padding=1, bias=False)
+        self.norm2 = instance_norm(cout)
+        self.act = nn.LeakyReLU(negative_slope, inplace=True)
+        self.skip: nn.Module = nn.Identity()
+        if cin != cout:
+            self.skip = nn.Sequential(nn.Conv2d(cin, cout, 1, bias=False), instance_norm(cout))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        y = self.act(self.norm1(self.conv1(x)))
+        y = self.norm2(self.conv2(y))
+        return self.act(y + self.skip(x))
+
+
+def upsample_to(x: torch.Tensor, size: Sequence[int]) -> torch.Tensor:
+    """Bilinear resize to ``size`` (a no-op when already there)."""
+    size = (int(size[0]), int(size[1]))
+    if tuple(x.shape[-2:]) == size:
+        return x
+    return F.interpolate(x, size=size, mode="bilinear", align_corners=False)
+
+
+class UpEncoder(nn.Module):
+    """UNETR's extra encoder on a token grid: ``steps`` x (upsample x2, ConvNormAct).
+
+    The last step lands exactly on the requested size, so patch sizes that are not powers of
+    two (ViT-*-14) still produce skips that match the decoder.
+    """
+
+    def __init__(self, cin: int, cout: int, steps: int, negative_slope: float = 0.01) -> None:
+        super().__init__()
+        if steps < 1:
+            raise ValueError("UpEncoder needs at least one step")
+        self.stages = nn.ModuleList(
+            ConvNormAct(cin if i == 0 else cout, cout, negative_slope=negative_slope)
+            for i in range(steps)
+        )
+
+    def forward(self, x: torch.Tensor, size: Sequence[int]) -> torch.Tensor:
+        n = len(self.stages)
+        for i, stage in enumerate(self.stages):
+            target = size if i == n - 1 else (x.shape[-2] * 2, x.shape[-1] * 2)
+            x = stage(upsample_to(x, target))
+        return x
+
+
+class UpStage(nn.Module):
+    """Decoder stage: upsample to the skip's size, ConvNormAct, concat skip, ResConvBlock."""
+
+    def __init__(self, cin: int, cskip: int, cout: int, negative_slope: float = 0.01) -> None:
+        super().__init__()
+        self.up_conv = ConvNormAct(cin, cout, negative_slope=negative_slope)
+        self.block = ResConvBlock(cout + cskip, cout, negative_slope=negative_slope)
+
+    def forward(self, x: torch.Tensor, skip: torch.Tensor) -> torch.Tensor:
+        x = self.up_conv(upsample_to(x, skip.shape[-2:]))
+        return self.block(torch.cat([x, skip], dim=1))
+
+
+class FiLM(nn.Module):
+    """Feature-wise linear modulation: ``gamma(c) * x + beta(c)`` over the last dim of x.
+
+    ``x`` is (B, N, D) tokens; ``c`` is (B, E) conditioning (the projected text embedding).
+    """
+
+    def __init__(self, cond_dim: int, dim: int) -> None:
+        super().__init__()
+        self.gamma = nn.Linear(cond_dim, dim)
+        self.beta = nn.Linear(cond_dim, dim)
+
+    def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        return self.gamma(cond).unsqueeze(1) * x + self.beta(cond).unsqueeze(1)
+
+
+class SideFusion(nn.Module):
+    """BASNet fusion: 1x1 conv over the stacked side logits.
+
+    Initialised to the mean of the sides, so an untrained fused map is a plain average and the
+    fused branch starts from a sensible point.
+    """
+
+    def __init__(self, n_sides: int) -> None:
+        super().__init__()
+        self.conv = nn.Conv2d(n_sides, 1, 1)
+        nn.init.constant_(self.conv.weight, 1.0 / n_sides)
+        nn.init.zeros_(self.conv.bias)
+
+    def forward(self, sides: Sequence[torch.Tensor]) -> torch.Tensor:
+        # The 1x1 conv written as a weighted sum: same maths, ~20x faster on CPU than a
+        # oneDNN convolution with one output channel.
+        x = torch.cat(list(sides), dim=1)
+        w = self.conv.weight.view(1, -1, 1, 1).to(x.dtype)
+        return (x * w).sum(dim=1, keepdim=True) + self.conv.bias.view(1, 1, 1, 1).to(x.dtype)
+
+
+class TokenMLP(nn.Sequential):
+    """Linear -> ReLU -> Linear on tokens (CLIP-Deconv's small MLP)."""
+
+    def __init__(self, dim: int, hidden: int) -> None:
+        super().__init__(nn.Linear(dim, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, dim))

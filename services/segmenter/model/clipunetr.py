@@ -1,0 +1,109 @@
+"""CLIPUNetr (paper §III-B): CLIP ViT taps + FiLM + UNETR extra encoders + BASNet side outputs.
+
+Shapes for ViT-B/16 at 224 (grid g = 14) with widths [c1, c2, c3, c4]:
+
+- FiLM on the last-tap tokens, then ``bottleneck`` (residual conv block D -> c4) at g: d5.
+- extra encoders: raw image -> ConvNormAct(3 -> c1) at H (e0); taps 1..3 -> repeated
+  (upsample x2, 3x3 conv, InstanceNorm, LeakyReLU) to H/2 (c2), H/4 (c3), H/8 (c4), i.e.
+  x8, x4, x2 of the grid for patch 16 (the step counts follow log2(patch size)).
+- decoder: d5 -> d4 (H/8) -> d3 (H/4) -> d2 (H/2) -> d1 (H); each stage upsamples to its
+  skip's size, 3x3 conv, concatenates the skip, then a residual conv block.
+- sides: a 3x3 conv to one channel on d5..d1, bilinear to H x W; fused by a 1x1 conv.
+  Output order: [side5, side4, side3, side2, side1, fused].
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from services.segmenter.model.backbone import ClipBackbone, tokens_to_grid
+from services.segmenter.model.base import SegmentationModel
+from services.segmenter.model.blocks import (
+    ConvNormAct,
+    FiLM,
+    ResConvBlock,
+    SideFusion,
+    UpEncoder,
+    UpStage,
+    upsample_to,
+)
+from services.segmenter.model.config import BackboneConfig
+from services.segmenter.model.registry import register_model
+
+
+@dataclass(frozen=True)
+class CLIPUNetrConfig:
+    """Decoder hyper-parameters. ``widths`` = [c1, c2, c3, c4], finest first."""
+
+    widths: tuple[int, int, int, int] = (64, 128, 256, 512)
+    taps: tuple[int, int, int, int] | None = None  # 1-based blocks; None: 1/4, 1/2, 3/4, end
+    negative_slope: float = 0.01
+
+    def resolve(self, backbone: BackboneConfig) -> CLIPUNetrConfig:
+        taps = self.taps or backbone.default_taps((0.25, 0.5, 0.75, 1.0))
+        widths = tuple(int(w) for w in self.widths)
+        if len(widths) != 4 or min(widths) < 1:
+            raise ValueError(f"clipunetr widths must be 4 positive ints, got {self.widths}")
+        if len(taps) != 4:
+            raise ValueError(f"clipunetr needs 4 taps, got {taps}")
+        return CLIPUNetrConfig(
+            widths=widths,
+            taps=tuple(int(t) for t in taps),
+            negative_slope=float(self.negative_slope),
+        )
+
+
+@register_model(
+    "clipunetr",
+    CLIPUNetrConfig,
+    backbone_defaults={
+        "tabletop-tiny": {"widths": (8, 16, 32, 64)},
+        "tabletop-micro": {"widths": (4, 8, 8, 16)},
+    },
+)
+class CLIPUNetr(SegmentationModel):
+    num_outputs = 6
+
+    def __init__(self, backbone: ClipBackbone, cfg: CLIPUNetrConfig) -> None:
+        super().__init__(backbone, cfg.taps)
+        d, e, p, a = backbone.width, backbone.embed_dim, backbone.patch_size, cfg.negative_slope
+        c1, c2, c3, c4 = cfg.widths
+        levels = max(1, round(math.log2(p)))  # x2 steps from the grid to the full size
+        self.film = FiLM(e, d)
+        self.enc_image = ConvNormAct(3, c1, negative_slope=a)
+        self.enc_taps = nn.ModuleList(
+            UpEncoder(d, c, max(1, levels - k), negative_slope=a)
+            for k, c in ((1, c2), (2, c3), (3, c4))
+        )
+        self.bottleneck = ResConvBlock(d, c4, negative_slope=a)
+        self.stages = nn.ModuleList(
+            UpStage(cin, cskip, cout, negative_slope=a)
+            for cin, cskip, cout in ((c4, c4, c4), (c4, c3, c3), (c3, c2, c2), (c2, c1, c1))
+        )
+        self.sides = nn.ModuleList(nn.Conv2d(c, 1, 3, padding=1) for c in (c4, c4, c3, c2, c1))
+        self.fuse = SideFusion(5)
+
+    def decode(
+        self,
+        images: torch.Tensor,
+        feats: list[torch.Tensor],
+        grid: tuple[int, int],
+        text: torch.Tensor,
+    ) -> list[torch.Tensor]:
+        h, w = images.shape[-2:]
+        *early, last = feats
+        # Skips finest first: image at H, tap1 at H/2, tap2 at H/4, tap3 at H/8.
+        skips = [self.enc_image(images.contiguous(memory_format=torch.channels_last))]
+        for k, (enc, tok) in enumerate(zip(self.enc_taps, early, strict=True), start=1):
+            skips.append(enc(tokens_to_grid(tok, grid), (max(1, h >> k), max(1, w >> k))))
+        x = self.bottleneck(tokens_to_grid(self.film(last[:, 1:], text), grid, has_cls=False))
+        features = [x]
+        for stage, skip in zip(self.stages, reversed(skips), strict=True):
+            x = stage(x, skip)
+            features.append(x)
+        sides = [upsample_to(conv(f), (h, w)) for conv, f in zip(self.sides, features, strict=True)]
+        return [*sides, self.fuse(sides)]
