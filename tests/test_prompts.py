@@ -1,0 +1,216 @@
+"""Referring-expression prompts: templates, unambiguity, negatives and the test protocol."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from services.sim.world import (
+    AFFORDANCE_TEMPLATES,
+    UMD_AFFORDANCES,
+    CameraPose,
+    Lighting,
+    Referent,
+    Scene,
+    SceneObject,
+    Table,
+    affordance_prompt_for,
+    affordance_prompts,
+    all_templates,
+    get_kind,
+    mask_for,
+    object_prompt_for,
+    object_prompts,
+    prompt_for_target,
+    render_sample,
+    render_view,
+    sample_scene,
+    sample_training_prompt,
+)
+from services.sim.world import test_prompt_samples as protocol_samples
+from services.sim.world import test_prompts as protocol_prompts
+
+TABLE = Table(texture="plain", seed=2)
+
+
+def scene_of(*specs: tuple[str, str]) -> Scene:
+    xs = np.linspace(0.15, 0.75, len(specs)) if len(specs) > 1 else [0.45]
+    objs = tuple(
+        SceneObject(i, kind, colour, float(x), 0.3)
+        for i, ((kind, colour), x) in enumerate(zip(specs, xs, strict=True))
+    )
+    return Scene(TABLE, Lighting(), objs)
+
+
+def test_at_least_39_distinct_templates_of_both_kinds() -> None:
+    ts = all_templates()
+    texts = [t for _, t in ts]
+    assert len(texts) == len(set(texts)) >= 39
+    kinds = {k for k, _ in ts}
+    assert kinds == {"object", "affordance"}
+    assert sum(k == "object" for k, _ in ts) >= 15
+    assert sum(k == "affordance" for k, _ in ts) >= 15
+    assert any("a photo of" in t for t in texts)
+
+
+def test_affordance_templates_cover_the_umd_labels_generically() -> None:
+    assert set(UMD_AFFORDANCES) <= set(AFFORDANCE_TEMPLATES)
+    rng = np.random.default_rng(0)
+    for aff in UMD_AFFORDANCES:
+        for tool in ("turner", "ladle", "shears", "tenderizer"):
+            p = affordance_prompt_for(tool, aff, rng)
+            assert tool in p and "{" not in p
+    assert affordance_prompt_for("shears", "cut", np.random.default_rng(0)).count("cuts") == 0
+    with pytest.raises(KeyError, match="unknown affordance 'fly'; valid: grasp"):
+        affordance_prompt_for("knife", "fly", rng)
+    p = affordance_prompt_for("mug", "grasp", np.random.default_rng(1), part="handle")
+    assert "mug" in p
+    assert (
+        object_prompt_for("apple", np.random.default_rng(3), colour="red").count("red apple") == 1
+    )
+
+
+def test_the_brief_examples_are_produced() -> None:
+    scene = scene_of(("mug", "blue"), ("knife", "black"), ("hammer", "red"), ("spoon", "silver"))
+    mug, knife, hammer, spoon = scene.objects
+    assert "the part of the mug you hold" in affordance_prompts(mug, "handle", scene)
+    assert "where the knife cuts" in affordance_prompts(knife, "blade", scene)
+    assert "the handle of the hammer" in affordance_prompts(hammer, "handle", scene)
+    assert "grab the spoon by its handle" in affordance_prompts(spoon, "handle", scene)
+    fruit = scene_of(("banana", "yellow"), ("marker", "red"))
+    assert "the yellow banana" in object_prompts(fruit.objects[0], fruit)
+    assert "something to write with" in object_prompts(fruit.objects[1], fruit)
+    assert "a photo of a banana" in object_prompts(fruit.objects[0], fruit)
+    # Combinations of both kinds: an affordance template around a colour/shape description.
+    combo = affordance_prompts(fruit.objects[1], "barrel", fruit)
+    assert "the part of the red marker you hold" in combo
+
+
+def test_prompts_are_unambiguous_in_their_scene() -> None:
+    two_fruit = scene_of(("apple", "red"), ("apple", "green"), ("lemon", "yellow"))
+    red, green, lemon = two_fruit.objects
+    ps = object_prompts(red, two_fruit)
+    assert "the round fruit" not in ps and "the apple" not in ps
+    assert "the red apple" in ps and "the red fruit" in ps
+    assert "the oval fruit" in object_prompts(lemon, two_fruit)
+    assert "something to eat" not in ps
+    alone = scene_of(("apple", "red"), ("marker", "blue"))
+    assert "the round fruit" in object_prompts(alone.objects[0], alone)
+    assert "something to eat" in object_prompts(alone.objects[0], alone)
+    markers = scene_of(("marker", "red"), ("marker", "blue"), ("knife", "black"))
+    mp = object_prompts(markers.objects[0], markers)
+    assert "the marker" not in mp and "something to write with" not in mp
+    assert "the red marker" in mp
+    ap = affordance_prompts(markers.objects[1], "cap", markers)
+    assert "the cap of the blue marker" in ap and "the cap of the marker" not in ap
+    # Two identical objects cannot be told apart at all.
+    twins = scene_of(("lemon", "yellow"), ("lemon", "yellow"))
+    assert object_prompts(twins.objects[0], twins) == []
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_no_prompt_is_shared_by_two_referents(seed: int) -> None:
+    scene = sample_scene(np.random.default_rng(seed), (4, 8), kinds=None)
+    owner: dict[str, object] = {}
+    for o in scene.objects:
+        for p in object_prompts(o, scene):
+            assert owner.setdefault(p, o.id) == o.id, f"{p!r} fits two objects"
+        for part in get_kind(o.kind).part_names:
+            for p in affordance_prompts(o, part, scene):
+                key = (o.id, part)
+                assert owner.setdefault(p, key) == key, f"{p!r} fits two referents"
+    for p in owner:
+        assert "{" not in p and "  " not in p and " a a" not in p and not p.startswith("a a")
+
+
+def test_articles_agreement_and_whole_object_parts() -> None:
+    scene = scene_of(
+        ("apple", "red"), ("marker", "orange"), ("scissors", "black"), ("tennis_ball", "yellow")
+    )
+    apple, marker, scissors, ball = scene.objects
+    assert "an apple" in object_prompts(apple, scene)
+    assert "an orange marker" in object_prompts(marker, scene)
+    sp = object_prompts(scissors, scene)
+    assert "a pair of scissors" in sp and "a scissors" not in sp
+    cut = affordance_prompts(scissors, "blades", scene)
+    assert "where the scissors cut" in cut and "where the scissors cuts" not in cut
+    assert "grab the scissors by their handles" in affordance_prompts(scissors, "handles", scene)
+    bp = affordance_prompts(ball, "ball", scene)
+    assert bp and not any("ball of the" in p for p in bp)
+
+
+def test_prompt_for_target() -> None:
+    assert prompt_for_target("banana") == "the yellow banana"
+    assert prompt_for_target("pepper", "red") == "the red pepper"
+    assert prompt_for_target("pepper") == "the red pepper"
+    assert prompt_for_target("marker", "blue") == "the blue marker"
+    with pytest.raises(KeyError, match="valid kinds"):
+        prompt_for_target("durian")
+    with pytest.raises(KeyError, match="valid: red, blue"):
+        prompt_for_target("marker", "silver")
+
+
+def test_negative_prompts_refer_to_nothing() -> None:
+    view, scene, _ = render_sample(np.random.default_rng(5))
+    taken = set()
+    for o in scene.objects:
+        taken |= set(object_prompts(o, scene))
+        for part in get_kind(o.kind).part_names:
+            taken |= set(affordance_prompts(o, part, scene))
+    for seed in range(20):
+        s = sample_training_prompt(scene, np.random.default_rng(seed), p_negative=1.0)
+        assert s.kind == "negative" and s.referent is None
+        assert not mask_for(view, s.referent).any()
+        assert s.prompt not in taken
+        present = {get_kind(o.kind).noun for o in scene.objects}
+        assert not any(f"the {n}" == s.prompt for n in present)
+
+
+def test_training_prompts_mix_kinds_and_refer_to_visible_pixels() -> None:
+    kinds = {"object": 0, "affordance": 0, "negative": 0}
+    for seed in range(40):
+        rng = np.random.default_rng(seed)
+        view, scene, _ = render_sample(rng, (128, 128))
+        s = sample_training_prompt(scene, rng, p_negative=0.2, view=view)
+        kinds[s.kind] += 1
+        if s.kind == "negative":
+            assert s.referent is None
+            continue
+        mask = mask_for(view, s.referent)
+        assert mask.any(), f"{s} has an empty mask"
+        if s.kind == "affordance":
+            assert s.referent.part is not None
+            assert np.array_equal(mask, view.part_masks[(s.referent.object_id, s.referent.part)])
+        else:
+            assert s.referent.part is None
+    assert all(n >= 3 for n in kinds.values()), kinds
+    with pytest.raises(ValueError, match="p_negative"):
+        sample_training_prompt(scene, np.random.default_rng(0), p_negative=1.5)
+
+
+def test_test_protocol_gives_one_prompt_of_each_kind() -> None:
+    scene = scene_of(("knife", "black"), ("banana", "yellow"), ("mug", "white"))
+    for o in scene.objects:
+        obj_p, aff_p = protocol_prompts(scene, o, np.random.default_rng(o.id))
+        assert obj_p in object_prompts(o, scene)
+        a, b = protocol_samples(scene, o.id, np.random.default_rng(o.id))
+        assert (a.prompt, b.prompt) == (obj_p, aff_p)
+        assert a.kind == "object" and a.referent == Referent(o.id)
+        assert b.kind == "affordance" and b.referent.part is not None
+        assert get_kind(o.kind).part(b.referent.part).affordance is not None
+        assert aff_p in affordance_prompts(o, b.referent.part, scene)
+    twins = scene_of(("lemon", "yellow"), ("lemon", "yellow"))
+    with pytest.raises(ValueError, match="cannot be told apart"):
+        protocol_prompts(twins, 0, np.random.default_rng(0))
+
+
+def test_mask_for_objects_and_parts() -> None:
+    scene = scene_of(("spatula", "red"))
+    view = render_view(scene, CameraPose(0.45, 0.3, height=0.4))
+    whole = mask_for(view, Referent(0))
+    blade = mask_for(view, Referent(0, "blade"))
+    handle = mask_for(view, Referent(0, "handle"))
+    assert blade.any() and handle.any()
+    assert np.array_equal(blade | handle, whole) and not (blade & handle).any()
+    assert not mask_for(view, Referent(7)).any()
+    assert not mask_for(view, None).any()
