@@ -1,0 +1,357 @@
+"""The REST gateway: accept prompts as tasks, hand them to the servo over the bus, report.
+
+:func:`create_app` builds the FastAPI app around a :class:`~services.gateway.bus.GatewayBus`
+and a :class:`~services.gateway.registry.TaskRegistry`; both are injected (``Depends``) into
+the handlers through ``app.state``, so there are no module globals and tests build as many apps
+as they like. Startup starts the bus and a sweep of the task timeouts; shutdown (uvicorn's
+answer to SIGTERM or Ctrl-C) stops both.
+
+Imports neither torch nor anything that does: the gateway runs on hosts without a GPU stack.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import time
+from collections.abc import AsyncIterator, Callable
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Depends, FastAPI, HTTPException, Query, Request, Response, status
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+
+from services import __version__
+from services.bus.messages import TaskState
+from services.gateway.bus import GatewayBus
+from services.gateway.models import (
+    ErrorMessage,
+    Health,
+    RobotView,
+    ServicesView,
+    Task,
+    TaskCreate,
+    TaskSummary,
+)
+from services.gateway.registry import RobotBusyError, TaskRecord, TaskRegistry, UnknownTaskError
+from services.gateway.settings import GatewaySettings
+
+__all__ = ["Gateway", "create_app", "router"]
+
+log = logging.getLogger("promptservo.gateway")
+
+RETRY_AFTER_S = 2
+"""``Retry-After`` sent with 503: services announce themselves within about a second."""
+
+DESCRIPTION = """\
+Send a prompt, the arm servos onto what it refers to.
+
+A task moves through `queued` (accepted, waiting for a servo to pick it up), then `probing`
+(the servo estimates its Jacobian), `servoing`, `grasping`, and ends `succeeded`, `failed` or
+`cancelled`. Poll `GET /v1/tasks/{id}` to follow it; `DELETE` it to stop the arm.
+"""
+
+
+class Gateway:
+    """What the handlers share: the bus, the task registry, the settings and the clock."""
+
+    def __init__(
+        self,
+        bus: GatewayBus,
+        registry: TaskRegistry,
+        settings: GatewaySettings,
+        clock: Callable[[], int],
+    ) -> None:
+        self.bus = bus
+        self.registry = registry
+        self.settings = settings
+        self.clock = clock
+        self.started_ns = clock()
+
+    def sweep(self) -> list[TaskRecord]:
+        """Apply the task timeouts; a task the gateway fails is also cancelled on the bus, in
+        case its servo got it late or is only slow to report."""
+        ended = self.registry.expire()
+        for record in ended:
+            log.warning(
+                "task %s on %s %s: %s", record.id, record.robot, record.state, record.reason
+            )
+            if record.state == "failed":
+                self.bus.send_task(record.to_spec("cancel"))
+        return ended
+
+    def robot_views(self) -> list[RobotView]:
+        now = self.clock()
+        active = self.registry.active_tasks()
+        return [
+            RobotView.from_sighting(
+                s, now_ns=now, timeout_s=self.settings.robot_timeout_s, active=active.get(robot)
+            )
+            for robot, s in sorted(self.bus.robots().items())
+        ]
+
+    def connected_robots(self) -> list[str]:
+        return [r.id for r in self.robot_views() if r.connected]
+
+    def services_view(self) -> ServicesView:
+        live = {
+            name: list(instances) for name, instances in sorted(self.bus.live_services().items())
+        }
+        required = list(self.settings.required_services)
+        missing = [name for name in required if not live.get(name)]
+        return ServicesView(services=live, required=required, missing=missing, ready=not missing)
+
+    def resolve_robot(self, requested: str | None) -> str:
+        """The robot a new task goes to; 422 on ``robot`` when it cannot be decided."""
+        views = {r.id: r for r in self.robot_views()}
+        connected = [r for r, v in views.items() if v.connected]
+        listed = ", ".join(connected) if connected else "none"
+        hint = "start a robot (e.g. `promptservo sim`) and wait for its joint states"
+        if requested is None:
+            if len(connected) == 1:
+                return connected[0]
+            if not connected:
+                raise field_error(
+                    "robot_none",
+                    ("body", "robot"),
+                    f"no robot is connected, so none can be chosen: {hint}",
+                    None,
+                )
+            raise field_error(
+                "robot_ambiguous",
+                ("body", "robot"),
+                f"{len(connected)} robots are connected ({listed}): name one in 'robot'",
+                None,
+            )
+        if requested in connected:
+            return requested
+        seen = views.get(requested)
+        why = (
+            f"robot {requested!r} sent no joint state for {seen.seen_ago_s:.1f} s"
+            if seen is not None
+            else f"robot {requested!r} is unknown"
+        )
+        raise field_error(
+            "robot_unknown", ("body", "robot"), f"{why}; connected robots: {listed}", requested
+        )
+
+    def require_services(self) -> None:
+        """503 naming each required service with no live instance."""
+        missing = self.services_view().missing
+        if missing:
+            raise HTTPException(
+                status.HTTP_503_SERVICE_UNAVAILABLE,
+                detail=(
+                    f"no live instance of {', '.join(missing)}: a task needs "
+                    f"{', '.join(self.settings.required_services)}; start the missing service(s) "
+                    f"(e.g. `promptservo {missing[0]}`) and retry"
+                ),
+                headers={"Retry-After": str(RETRY_AFTER_S)},
+            )
+
+    def health(self) -> Health:
+        bus = self.bus.health()
+        services = self.services_view()
+        return Health(
+            status="ok" if bus.ok else "unavailable",
+            bus=bus.detail,
+            ready=services.ready,
+            missing_services=services.missing,
+            robots_connected=len(self.connected_robots()),
+            tasks_active=len(self.registry.active_tasks()),
+            uptime_s=round((self.clock() - self.started_ns) / 1e9, 3),
+        )
+
+
+def field_error(
+    kind: str, loc: tuple[str | int, ...], msg: str, value: Any
+) -> RequestValidationError:
+    """A 422 in FastAPI's own shape (``{"detail": [{"type", "loc", "msg", "input"}]}``) for
+    checks that need more than the body, such as whether the named robot is connected."""
+    return RequestValidationError([{"type": kind, "loc": loc, "msg": msg, "input": value}])
+
+
+def get_gateway(request: Request) -> Gateway:
+    """The app's :class:`Gateway`, with the task timeouts applied, so every answer is current."""
+    gateway: Gateway = request.app.state.gateway
+    gateway.sweep()
+    return gateway
+
+
+GatewayDep = Annotated[Gateway, Depends(get_gateway)]
+
+router = APIRouter()
+
+_NOT_FOUND = {404: {"model": ErrorMessage, "description": "No task with that id"}}
+
+
+@router.post(
+    "/v1/tasks",
+    status_code=status.HTTP_202_ACCEPTED,
+    response_model=Task,
+    tags=["tasks"],
+    summary="Start a task",
+    responses={
+        409: {"model": ErrorMessage, "description": "The robot already has an active task"},
+        503: {"model": ErrorMessage, "description": "A service a task needs is not running"},
+    },
+)
+def create_task(body: TaskCreate, gateway: GatewayDep, response: Response) -> Task:
+    """Queue a task on a robot and publish it to the robot's task key.
+
+    422 names the field at fault; 409 when the robot is busy; 503 names the services (segmenter,
+    composer, servo) that have no live instance.
+    """
+    robot = gateway.resolve_robot(body.robot)
+    gateway.require_services()
+    record = gateway.registry.create(
+        robot=robot, prompt=body.prompt, constraints=body.constraints, grasp=body.grasp
+    )
+    gateway.bus.send_task(record.to_spec("start"))
+    response.headers["Location"] = f"/v1/tasks/{record.id}"
+    return Task.from_record(record)
+
+
+@router.get("/v1/tasks", response_model=list[TaskSummary], tags=["tasks"], summary="List tasks")
+def list_tasks(
+    gateway: GatewayDep,
+    robot: Annotated[str | None, Query(description="Only this robot's tasks.")] = None,
+    state: Annotated[TaskState | None, Query(description="Only tasks in this state.")] = None,
+    limit: Annotated[int, Query(ge=1, le=1000, description="At most this many.")] = 100,
+) -> list[TaskSummary]:
+    """Tasks, newest first (without their error history; get one task for that)."""
+    records = gateway.registry.tasks(robot=robot, state=state, limit=limit)
+    return [TaskSummary.from_record(r) for r in records]
+
+
+@router.get(
+    "/v1/tasks/{task_id}",
+    response_model=Task,
+    tags=["tasks"],
+    summary="Get a task",
+    responses=_NOT_FOUND,
+)
+def get_task(task_id: str, gateway: GatewayDep) -> Task:
+    """State, reason, error history and timestamps of one task."""
+    return Task.from_record(gateway.registry.get(task_id))
+
+
+@router.delete(
+    "/v1/tasks/{task_id}",
+    status_code=status.HTTP_202_ACCEPTED,
+    response_model=Task,
+    tags=["tasks"],
+    summary="Cancel a task",
+    responses={
+        200: {"model": Task, "description": "Already ended, or cancelled before a servo ran it"},
+        **_NOT_FOUND,
+    },
+)
+def cancel_task(task_id: str, gateway: GatewayDep, response: Response) -> Task:
+    """Stop a task: the servo holds the arm still and reports ``cancelled``.
+
+    202 while the cancel travels to the servo (the task stays active, ``cancel_requested``
+    true, until it confirms); 200 when there was nothing to wait for.
+    """
+    outcome = gateway.registry.request_cancel(task_id)
+    if outcome.kind != "finished":
+        gateway.bus.send_task(outcome.record.to_spec("cancel"))
+    if outcome.kind != "requested":
+        response.status_code = status.HTTP_200_OK
+    return Task.from_record(outcome.record)
+
+
+@router.get("/v1/robots", response_model=list[RobotView], tags=["robots"], summary="List robots")
+def list_robots(gateway: GatewayDep) -> list[RobotView]:
+    """Robots seen through their joint states, with their last state and whether busy."""
+    return gateway.robot_views()
+
+
+@router.get("/v1/services", response_model=ServicesView, tags=["services"], summary="List services")
+def list_services(gateway: GatewayDep) -> ServicesView:
+    """Live instances by service, from their liveliness tokens."""
+    return gateway.services_view()
+
+
+@router.get(
+    "/healthz",
+    response_model=Health,
+    tags=["health"],
+    summary="Health",
+    responses={503: {"model": Health, "description": "The gateway cannot use the bus"}},
+)
+def healthz(gateway: GatewayDep, response: Response) -> Health:
+    """200 while the gateway can use the bus (``ready`` says whether tasks can start)."""
+    health = gateway.health()
+    if health.status != "ok":
+        response.status_code = status.HTTP_503_SERVICE_UNAVAILABLE
+    return health
+
+
+async def _sweep_forever(gateway: Gateway) -> None:
+    while True:
+        await asyncio.sleep(gateway.settings.sweep_interval_s)
+        try:
+            gateway.sweep()
+        except Exception:
+            log.exception("task sweep failed")
+
+
+def _log_state_changes(record: TaskRecord) -> None:
+    event = record.events[-1]
+    if event.at_ns == record.updated_ns:
+        log.info("task %s on %s: %s %s", record.id, record.robot, event.state, event.reason)
+
+
+def create_app(
+    bus: GatewayBus,
+    settings: GatewaySettings | None = None,
+    *,
+    registry: TaskRegistry | None = None,
+    clock: Callable[[], int] = time.time_ns,
+) -> FastAPI:
+    """The gateway app on ``bus``. ``registry`` defaults to an in-memory one built from
+    ``settings``; pass another (e.g. backed by a store) to keep tasks elsewhere."""
+    settings = settings or GatewaySettings()
+    if registry is None:
+        registry = TaskRegistry(
+            ack_timeout_s=settings.ack_timeout_s,
+            status_timeout_s=settings.status_timeout_s,
+            max_tasks=settings.max_tasks,
+            max_history=settings.max_history,
+            clock=clock,
+        )
+    registry.add_listener(_log_state_changes)
+    gateway = Gateway(bus, registry, settings, clock)
+
+    @contextlib.asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        bus.start(registry.apply_status)
+        sweeper = asyncio.create_task(_sweep_forever(gateway))
+        try:
+            yield
+        finally:
+            sweeper.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await sweeper
+            bus.close()
+
+    app = FastAPI(
+        title="promptservo gateway",
+        version=__version__,
+        description=DESCRIPTION,
+        lifespan=lifespan,
+    )
+    app.state.gateway = gateway
+    app.include_router(router)
+
+    async def not_found(request: Request, exc: Exception) -> JSONResponse:
+        return JSONResponse({"detail": str(exc)}, status_code=status.HTTP_404_NOT_FOUND)
+
+    async def conflict(request: Request, exc: Exception) -> JSONResponse:
+        return JSONResponse({"detail": str(exc)}, status_code=status.HTTP_409_CONFLICT)
+
+    app.add_exception_handler(UnknownTaskError, not_found)
+    app.add_exception_handler(RobotBusyError, conflict)
+    return app

@@ -1,0 +1,84 @@
+"""What the gateway app is told at construction: timeouts, limits, which services it needs.
+
+Plain data, validated once, so a bad value fails at start with a message instead of as odd
+behaviour later. Where the app listens (host, port) is the command line's business, not the
+app's; how it joins the bus is :class:`services.bus.session.BusSettings`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Final
+
+from services.bus import keys
+
+__all__ = [
+    "DEFAULT_CONSTRAINTS",
+    "DEFAULT_REQUIRED_SERVICES",
+    "DEFAULT_WATCHED_SERVICES",
+    "MAX_PROMPT_LENGTH",
+    "GatewaySettings",
+]
+
+MAX_PROMPT_LENGTH: Final = 200
+"""Longest prompt accepted, in characters: CLIP's text encoder reads 77 tokens, and a referring
+expression that needs more than about 200 characters is almost certainly not one."""
+
+DEFAULT_CONSTRAINTS: Final[tuple[str, ...]] = ("p2p", "par")
+"""Point-to-point plus parallel-line: reach the object and align the gripper with its axis."""
+
+DEFAULT_REQUIRED_SERVICES: Final[tuple[str, ...]] = ("segmenter", "composer", "servo")
+"""A task needs all three: masks, then constraint errors, then joint commands."""
+
+DEFAULT_WATCHED_SERVICES: Final[tuple[str, ...]] = (
+    "segmenter",
+    "composer",
+    "servo",
+    "sim",
+    "gateway",
+)
+"""Services listed by ``GET /v1/services`` (each gets a liveliness watcher)."""
+
+
+def _positive(value: float, name: str, *, zero_ok: bool = False) -> float:
+    ok = math.isfinite(value) and (value >= 0 if zero_ok else value > 0)
+    if not ok:
+        bound = ">= 0 (0 turns it off)" if zero_ok else "> 0"
+        raise ValueError(f"gateway setting {name} must be a finite number {bound}, got {value}")
+    return float(value)
+
+
+@dataclass(frozen=True)
+class GatewaySettings:
+    """Behaviour of the gateway app (see :func:`services.gateway.app.create_app`)."""
+
+    required_services: tuple[str, ...] = DEFAULT_REQUIRED_SERVICES
+    """``POST /v1/tasks`` answers 503 while any of these has no live instance."""
+    robot_timeout_s: float = 3.0
+    """A robot counts as connected while its last joint state is at most this old."""
+    ack_timeout_s: float = 10.0
+    """A queued task that no servo acknowledges (with any TaskStatus) within this long fails;
+    a cancel the servo does not confirm within this long is recorded as cancelled anyway."""
+    status_timeout_s: float = 30.0
+    """An active task whose servo goes silent this long fails (0: wait forever)."""
+    max_tasks: int = 10_000
+    """Tasks kept in memory; beyond it the oldest finished ones are forgotten."""
+    max_history: int = 5_000
+    """Rows of error history kept per task (the newest)."""
+    sweep_interval_s: float = 0.5
+    """How often the app checks the timeouts above in the background."""
+
+    def __post_init__(self) -> None:
+        for name in self.required_services:
+            keys.validate_id(name, "service name")
+        object.__setattr__(self, "required_services", tuple(self.required_services))
+        _positive(self.robot_timeout_s, "robot_timeout_s")
+        _positive(self.ack_timeout_s, "ack_timeout_s")
+        _positive(self.status_timeout_s, "status_timeout_s", zero_ok=True)
+        _positive(self.sweep_interval_s, "sweep_interval_s")
+        if self.max_tasks < 1 or self.max_history < 1:
+            raise ValueError(
+                f"gateway settings max_tasks and max_history must be >= 1, got "
+                f"{self.max_tasks} and {self.max_history}"
+            )
