@@ -1,4 +1,4 @@
-"""Geometric constraints in homogeneous image coordinates (paper §III-C, Eq. 1).
+"""Geometric constraints in homogeneous image coordinates (paper §III-C, Eq. 5).
 
 Points are ``(x, y, 1)``, a line through ``f_i`` and ``f_j`` is ``l_ij = f_i x f_j`` and a
 point lies on a line when ``f . l = 0``. Each constraint is a task function that is zero

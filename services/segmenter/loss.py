@@ -1,4 +1,4 @@
-"""BASNet's hybrid loss (paper eq. 4-5): per output BCE + (1 - SSIM) + IoU, summed with weights.
+"""BASNet's hybrid loss (paper Eqs. 3-4): per output BCE + (1 - SSIM) + IoU, summed with weights.
 
 Departures from BASNet, on purpose:
 

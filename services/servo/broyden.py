@@ -1,6 +1,6 @@
 """Jacobian estimation without calibration: the Broyden rank-one update and the probe solve.
 
-The paper's Eq. 4 writes ``e`` in the numerator; the update needs the *change* of the error
+The paper's Eq. 7 writes ``e`` in the numerator; the update needs the *change* of the error
 over the step, ``de = e_k - e_{k-1}`` (the secant condition ``J_new dq = de`` for ``lam = 1``).
 """
 
