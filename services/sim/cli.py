@@ -1,4 +1,5 @@
-"""Commands of the sim room. Arguments only: handlers import numpy/OpenCV when they run."""
+"""Commands of the sim room (`data render`, `sim run`, `sim batch`). Arguments only: handlers
+import numpy, OpenCV, pymunk (and torch for a checkpoint) when they run."""
 
 from __future__ import annotations
 
@@ -9,6 +10,52 @@ def _data_render(args: argparse.Namespace) -> int:
     from services.sim.world.dataset import run_data_render_command
 
     return run_data_render_command(args)
+
+
+def _sim_run(args: argparse.Namespace) -> int:
+    from services.sim.commands import run_sim_command
+
+    return run_sim_command(args)
+
+
+def _sim_batch(args: argparse.Namespace) -> int:
+    from services.sim.commands import run_batch_command
+
+    return run_batch_command(args)
+
+
+def _loop_arguments(p: argparse.ArgumentParser) -> None:
+    """Arguments shared by ``sim run`` and ``sim batch``."""
+    p.add_argument(
+        "--constraints",
+        default="p2p,par",
+        help="comma-separated constraints among p2p, p2l, l2l, par (default p2p,par); line "
+        "constraints are dropped for round targets",
+    )
+    p.add_argument(
+        "--segmenter",
+        default=None,
+        metavar="oracle|DIR",
+        help="'oracle' (ground-truth visible mask) or a checkpoint folder; default: the shipped "
+        "model (models/tabletop-tiny or $PROMPTSERVO_MODEL)",
+    )
+    p.add_argument(
+        "--controller",
+        choices=("broyden", "analytic"),
+        default="broyden",
+        help="Broyden UIBVS (default) or the analytic-Jacobian reference",
+    )
+    p.add_argument(
+        "--max-steps", type=int, default=150, help="most controller steps per grasp (150)"
+    )
+    p.add_argument(
+        "--noise",
+        type=float,
+        default=0.0,
+        metavar="SIGMA",
+        help="camera sensor noise, Gaussian sigma in 0..1 image units (default 0)",
+    )
+    p.add_argument("--json", action="store_true", help="print one JSON object on the last line")
 
 
 def _group(sub: argparse._SubParsersAction, name: str, **kw: str) -> argparse._SubParsersAction:
@@ -53,3 +100,50 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_data_render)
+
+    sim = _group(
+        sub,
+        "sim",
+        help="closed-loop grasping in the simulator",
+        description="Servo the simulated planar arm's eye-in-hand camera onto a prompted "
+        "object (render -> segment -> compose -> Broyden UIBVS -> physics) and grasp it.",
+    )
+    r = sim.add_parser(
+        "run",
+        help="one grasp in one scene",
+        description=(
+            "Servo to --target in --scene with the constraints, then lower, close, check the "
+            "held object and carry it 10 cm. Exit status 0 on success, 1 on a failed grasp. "
+            "--json prints a JSON object (success, reason, failure, steps, final_error_px, "
+            "grasped, target, prompt, controller, states, wall time, ...) on the last line."
+        ),
+    )
+    r.add_argument(
+        "--scene", required=True, metavar="seed:S|FILE", help="a random scene or a JSON file"
+    )
+    r.add_argument("--target", required=True, metavar="KIND", help="object kind to grasp")
+    r.add_argument(
+        "--prompt", default=None, help="segmenter prompt (default: e.g. 'the yellow banana')"
+    )
+    _loop_arguments(r)
+    r.add_argument("--video", metavar="FILE.mp4", help="write camera + top view video")
+    r.add_argument("--plot", metavar="FILE.png", help="write the error-per-step plot")
+    r.add_argument(
+        "--trajectory", action="store_true", help="include every step's record in the JSON"
+    )
+    r.set_defaults(func=_sim_run)
+
+    b = sim.add_parser(
+        "batch",
+        help="many random grasps: success rate, failure reasons, median steps",
+        description=(
+            "Run --n random grasp scenes seed:S0.. seed:S0+N-1, each with a random graspable "
+            "robot object as target, and print the success rate, the failure reasons and the "
+            "median steps (to convergence)."
+        ),
+    )
+    b.add_argument("--n", type=int, default=100, help="number of scenes (100)")
+    b.add_argument("--seed0", type=int, default=0, help="first scene seed (0)")
+    _loop_arguments(b)
+    b.add_argument("--quiet", action="store_true", help="no progress bar")
+    b.set_defaults(func=_sim_batch)

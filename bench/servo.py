@@ -1,0 +1,99 @@
+"""Broyden UIBVS against the analytic-Jacobian reference on the same grasp scenes.
+
+    python bench/servo.py [--n 100] [--seed0 0] [--segmenter oracle] [--constraints p2p,par]
+                          [--max-steps 150] [--noise 0] [--json FILE]
+
+Each case (scene ``seed:S``, its randomly drawn graspable target, the same start pose) is run
+once with each controller, side by side, with the oracle segmenter by default so that only the
+Jacobian differs. It prints both success rates, the median steps to convergence of each (over
+the cases both converged on, so the medians are paired), the ratio Broyden / analytic (the
+project's target is <= 2), steps/s and the time per 100 scenes. It asserts nothing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+from collections import Counter
+from pathlib import Path
+
+from tqdm import tqdm
+
+from services.sim.batch import grasp_cases
+from services.sim.commands import load_segment_fn
+from services.sim.loop import LoopConfig, run_grasp
+from services.sim.task import TaskConfig
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--n", type=int, default=100)
+    ap.add_argument("--seed0", type=int, default=0)
+    ap.add_argument("--segmenter", default="oracle")
+    ap.add_argument("--constraints", default="p2p,par")
+    ap.add_argument("--max-steps", type=int, default=150)
+    ap.add_argument("--noise", type=float, default=0.0)
+    ap.add_argument("--json", metavar="FILE", help="also write every run's numbers here")
+    args = ap.parse_args(argv)
+
+    segment = load_segment_fn(args.segmenter)
+    task = TaskConfig(constraints=tuple(args.constraints.split(",")))
+    configs = {
+        name: LoopConfig(
+            task=task, controller=name, max_steps=args.max_steps, noise_sigma=args.noise
+        )
+        for name in ("broyden", "analytic")
+    }
+    rows: list[dict] = []
+    wall = dict.fromkeys(configs, 0.0)
+    steps = dict.fromkeys(configs, 0)
+    for case in tqdm(grasp_cases(args.n, args.seed0), total=args.n, desc="servo bench",
+                     file=sys.stderr):  # fmt: skip
+        row: dict = {"seed": case.seed, "target": case.target_kind}
+        for name, cfg in configs.items():
+            t0 = time.perf_counter()
+            run = run_grasp(case.scene, case.target_id, segment, cfg)
+            wall[name] += time.perf_counter() - t0
+            steps[name] += run.steps
+            row[name] = {
+                "success": run.success,
+                "failure": run.failure,
+                "steps": run.steps,
+                "converged_at": run.converged_at,
+                "final_error_px": run.final_error_px,
+            }
+        rows.append(row)
+
+    print(f"{args.n} scenes seed:{args.seed0}..{args.seed0 + args.n - 1}, segmenter "
+          f"{segment.name}, constraints {args.constraints}")  # fmt: skip
+    for name in configs:
+        ok = sum(r[name]["success"] for r in rows)
+        fails = Counter(r[name]["failure"] for r in rows if not r[name]["success"])
+        conv = [r[name]["converged_at"] for r in rows if r[name]["converged_at"] is not None]
+        med = statistics.median(conv) if conv else float("nan")
+        print(
+            f"{name:9s} success {ok}/{args.n} ({100 * ok / args.n:.1f}%), converged {len(conv)}, "
+            f"median steps to convergence {med:g}, failures {dict(fails) or 'none'}, "
+            f"{steps[name] / wall[name]:.1f} steps/s, {100 * wall[name] / args.n:.1f} s per "
+            "100 scenes"
+        )
+    both = [r for r in rows if r["broyden"]["converged_at"] and r["analytic"]["converged_at"]]
+    if both:
+        mb = statistics.median(r["broyden"]["converged_at"] for r in both)
+        ma = statistics.median(r["analytic"]["converged_at"] for r in both)
+        ratios = [r["broyden"]["converged_at"] / r["analytic"]["converged_at"] for r in both]
+        print(
+            f"paired over {len(both)} scenes both converged on: median steps broyden {mb:g}, "
+            f"analytic {ma:g}, ratio of medians {mb / ma:.2f} (median per-scene ratio "
+            f"{statistics.median(ratios):.2f}, worst {max(ratios):.2f})"
+        )
+    if args.json:
+        Path(args.json).write_text(json.dumps({"args": vars(args), "runs": rows}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,474 @@
+"""Grasp scenes: the paper's robot objects on the table plus the arm's start pose.
+
+A grasp scene is a world :class:`~services.sim.world.Scene` (what the camera renders) plus the
+initial joint angles. It comes from ``seed:S`` (random, reproducible) or from a JSON file::
+
+    {"objects": [{"kind": "banana", "colour": "yellow", "pose": [0.45, 0.38, 0.3]},
+                 {"id": 7, "kind": "marker", "colour": "red", "x": 0.3, "y": 0.2}],
+     "q0": [0.2, -1.1, 0.4],        # optional: sampled with the target in view if absent
+     "seed": 0,                     # optional: seeds the start pose and the sensor noise
+     "table": {...}, "lighting": {...}}   # optional, as in the world's scene JSON
+
+Objects take ``pose: [x, y, theta]`` or ``x``, ``y``, ``theta``; ``id`` defaults to the list
+index and ``scale`` / ``variant`` as in the world's scene JSON. Everything is validated with a
+:class:`~services.sim.world.SceneError` that names the field and the fix, including objects
+that overlap (physics cannot start from interpenetration) and joint angles beyond the limits.
+
+A seed scene holds 3-6 distinct kinds of the paper's robot objects (apple, pepper, lemon,
+carrot, banana, tennis ball, umbrella, marker), each sized within its catalogue range but no
+wider than the open gripper allows (85 mm minus 5 mm to spare each side: the catalogue's
+biggest apples and peppers would not fit a Robotiq 2F-85 either), placed without overlap, at
+least 5 cm apart (the fingers need room beside the target) and where the arm can reach them
+with the fingers across their narrow side. The start pose is drawn per target: the target
+wholly in the camera's view at a random place and a random relative heading (within 50
+degrees of a grasp heading), so servoing starts with the target seen, as in the paper's runs.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from services.sim.arm import ArmGeometry, IKError, inverse_kinematics, wrap_angle
+from services.sim.camera_rig import EyeInHandCamera
+from services.sim.image_model import polygon_moments
+from services.sim.world.camera import homography, unproject
+from services.sim.world.catalogue import KINDS, ROBOT_KINDS
+from services.sim.world.scene import (
+    Scene,
+    SceneError,
+    SceneObject,
+    sample_lighting,
+    sample_table,
+    scene_from_dict,
+    scene_to_dict,
+)
+from services.sim.world.shapes import N_VARIANTS, get_geometry
+
+__all__ = [
+    "MASSES",
+    "GraspScene",
+    "TargetError",
+    "grasp_headings",
+    "grasp_scene_from_json",
+    "grasp_width",
+    "hull",
+    "load_grasp_scene",
+    "object_axis",
+    "sample_grasp_scene",
+    "sample_start_pose",
+]
+
+#: Typical masses (kg); anything not listed weighs 0.15 kg.
+MASSES: dict[str, float] = {
+    "apple": 0.18,
+    "pepper": 0.16,
+    "lemon": 0.1,
+    "carrot": 0.07,
+    "banana": 0.12,
+    "tennis_ball": 0.058,
+    "umbrella": 0.35,
+    "marker": 0.015,
+}
+GRASP_CLEARANCE = 0.005
+"""Room (m) to spare each side between an object's width and the open gripper."""
+OBJECT_GAP = 0.05
+"""Minimum gap (m) between seed-scene objects' outlines: a finger is 12 mm thick and the open
+fingers stand up to 34 mm beside a narrow target."""
+JOINT_MARGIN = 0.1
+"""Start and grasp poses keep this far (rad) from every joint limit."""
+
+
+class TargetError(SceneError):
+    """The requested target is not in the scene (or not uniquely)."""
+
+
+# -------------------------------------------------------------------------------- geometry
+
+
+@lru_cache(maxsize=512)
+def _local_axis(kind: str, colour: str, variant: int) -> tuple[float, float, float]:
+    """(axis angle, length, width) of the silhouette's principal axis, object frame, scale 1."""
+    geom = get_geometry(kind, colour, variant)
+    _, _, cov = polygon_moments(geom.silhouette)
+    values, vectors = np.linalg.eigh(cov)
+    major = vectors[:, 1]
+    angle = math.atan2(major[1], major[0])
+    fp = geom.footprint()
+    along = fp @ major
+    across = fp @ np.array([-major[1], major[0]])
+    return angle, float(np.ptp(along)), float(np.ptp(across))
+
+
+def object_axis(obj: SceneObject) -> float:
+    """Table-frame angle of the object's principal (long) axis, in [-pi, pi)."""
+    return wrap_angle(obj.theta + _local_axis(obj.kind, obj.colour, obj.variant % N_VARIANTS)[0])
+
+
+def grasp_width(obj: SceneObject) -> float:
+    """Width (m) of the object's outline across its principal axis: what the fingers span."""
+    return _local_axis(obj.kind, obj.colour, obj.variant % N_VARIANTS)[2] * obj.scale
+
+
+def hull(obj: SceneObject) -> NDArray[np.float64]:
+    """The object's collision outline (convex hull of its silhouette) in the table frame (m)."""
+    fp = get_geometry(obj.kind, obj.colour, obj.variant).footprint()
+    tr = obj.transform()
+    return fp @ tr[:2, :2].T + tr[:2, 2]
+
+
+def grasp_headings(obj: SceneObject) -> tuple[float, float]:
+    """The two gripper headings that close the fingers across the object's narrow side."""
+    a = object_axis(obj)
+    return a, wrap_angle(a + math.pi)
+
+
+def fits_gripper(obj: SceneObject, geometry: ArmGeometry) -> bool:
+    return grasp_width(obj) <= geometry.gripper.max_opening - 2 * GRASP_CLEARANCE
+
+
+def _hull_distance(a: NDArray[np.float64], b: NDArray[np.float64]) -> float:
+    """Distance between two convex polygons (0 when they touch or overlap)."""
+    for poly in (a, b):  # separating axis test on both polygons' edge normals
+        edges = np.roll(poly, -1, axis=0) - poly
+        normals = np.stack([-edges[:, 1], edges[:, 0]], 1)
+        pa, pb = a @ normals.T, b @ normals.T
+        if np.any((pa.max(0) < pb.min(0)) | (pb.max(0) < pa.min(0))):
+            break
+    else:
+        return 0.0
+
+    def point_to_edges(pts: NDArray, poly: NDArray) -> float:
+        s, e = poly, np.roll(poly, -1, axis=0)
+        d = e - s
+        t = np.clip(
+            np.einsum("nkd,kd->nk", pts[:, None, :] - s[None], d) / np.sum(d * d, 1), 0.0, 1.0
+        )
+        closest = s[None] + t[..., None] * d[None]
+        return float(np.min(np.linalg.norm(pts[:, None, :] - closest, axis=2)))
+
+    return min(point_to_edges(a, b), point_to_edges(b, a))
+
+
+def _joint_margin_ok(geometry: ArmGeometry, q: NDArray[np.float64], margin: float) -> bool:
+    return bool(np.all(q >= geometry.lower + margin) and np.all(q <= geometry.upper - margin))
+
+
+def _ik(geometry: ArmGeometry, pose: Sequence[float], elbow: str) -> NDArray[np.float64] | None:
+    try:
+        q = inverse_kinematics(geometry, pose, elbow=elbow)  # type: ignore[arg-type]
+    except IKError:
+        return None
+    return q if _joint_margin_ok(geometry, q, JOINT_MARGIN) else None
+
+
+def _outward(geometry: ArmGeometry, x: float, y: float) -> float:
+    bx, by, _ = geometry.base_pose
+    return math.atan2(y - by, x - bx)
+
+
+def _grasp_options(obj: SceneObject, geometry: ArmGeometry) -> list[tuple[float, str]]:
+    """Feasible (heading, elbow) grasps at the object's centre, the outward-pointing first."""
+    out = _outward(geometry, obj.x, obj.y)
+    heads = sorted(grasp_headings(obj), key=lambda h: abs(wrap_angle(h - out)))
+    return [
+        (h, e)
+        for h in heads
+        for e in ("up", "down")
+        if _ik(geometry, (obj.x, obj.y, h), e) is not None
+    ]
+
+
+# -------------------------------------------------------------------------------- the scene
+
+
+@dataclass(frozen=True)
+class GraspScene:
+    """A world scene, the arm's start pose (None: drawn for the target) and where it came from."""
+
+    scene: Scene
+    q0: tuple[float, float, float] | None
+    source: str
+    seed: int = 0
+
+    def kinds(self) -> list[str]:
+        return sorted(self.scene.kinds())
+
+    def describe(self) -> str:
+        return ", ".join(f"{o.kind} ({o.colour}, id {o.id})" for o in self.scene.objects)
+
+    def target_id(self, kind: str) -> int:
+        """The id of the one object of ``kind``; a :class:`TargetError` lists what there is."""
+        if kind not in KINDS:
+            alias = kind.strip().lower().replace(" ", "_").replace("-", "_")
+            hint = f" (did you mean {alias!r}?)" if alias in KINDS else ""
+            raise TargetError(
+                f"unknown target kind {kind!r}{hint}; this scene has: {self.describe()}"
+            )
+        ids = [o.id for o in self.scene.objects if o.kind == kind]
+        if not ids:
+            raise TargetError(
+                f"the scene {self.source} has no {kind!r}; it has: {self.describe()}. Pick one of "
+                f"--target {' | '.join(self.kinds())}"
+            )
+        if len(ids) > 1:
+            raise TargetError(
+                f"the scene {self.source} has {len(ids)} objects of kind {kind!r} (ids {ids}): "
+                "the target must be unique; give the others another kind"
+            )
+        return ids[0]
+
+    def graspable_ids(self, geometry: ArmGeometry | None = None) -> list[int]:
+        """Robot objects that fit the open gripper and can be reached across their narrow side."""
+        g = geometry if geometry is not None else ArmGeometry()
+        return [
+            o.id
+            for o in self.scene.objects
+            if o.kind in ROBOT_KINDS and fits_gripper(o, g) and _grasp_options(o, g)
+        ]
+
+    def to_dict(self) -> dict[str, Any]:
+        d = scene_to_dict(self.scene)
+        if self.q0 is not None:
+            d["q0"] = list(self.q0)
+        d["seed"] = self.seed
+        return d
+
+
+def _rng_for(seed: int, *salt: int) -> np.random.Generator:
+    return np.random.default_rng([int(seed), *salt])
+
+
+def _size_for_gripper(
+    kind: str, colour: str, variant: int, geometry: ArmGeometry, rng: np.random.Generator
+) -> float:
+    """A scale within the catalogue's size range, capped so the width fits the open gripper."""
+    k = KINDS[kind]
+    lo, hi = k.size_range
+    _, _, width = _local_axis(kind, colour, variant)
+    max_width = geometry.gripper.max_opening - 2 * GRASP_CLEARANCE
+    # length of the outline at scale 1 is ~nominal_length; the scale fixes both together
+    cap = k.nominal_length * max_width / width
+    hi_fit = min(hi, cap)
+    lo_fit = min(lo, hi_fit)
+    return float(rng.uniform(lo_fit, hi_fit) / k.nominal_length)
+
+
+def sample_grasp_scene(
+    seed: int,
+    geometry: ArmGeometry | None = None,
+    camera: EyeInHandCamera | None = None,
+    n_objects: tuple[int, int] = (3, 6),
+) -> GraspScene:
+    """The random grasp scene ``seed:S`` (same seed, same scene)."""
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise SceneError(f"the scene seed must be an integer >= 0, got {seed!r}")
+    g = geometry if geometry is not None else ArmGeometry()
+    cam = camera if camera is not None else EyeInHandCamera()
+    rng = _rng_for(seed, 0)
+    table = sample_table(rng)
+    lighting = sample_lighting(rng)
+    lo, hi = n_objects
+    n = int(rng.integers(lo, hi + 1))
+    kinds = [str(k) for k in rng.permutation(list(ROBOT_KINDS))]
+    objects: list[SceneObject] = []
+    hulls: list[NDArray[np.float64]] = []
+    for kind in kinds:
+        if len(objects) == n:
+            break
+        colour = str(rng.choice(list(KINDS[kind].colours)))
+        variant = int(rng.integers(0, N_VARIANTS))
+        scale = _size_for_gripper(kind, colour, variant, g, rng)
+        for _ in range(80):
+            cand = SceneObject(
+                len(objects),
+                kind,
+                colour,
+                float(rng.uniform(0.06, table.width - 0.06)),
+                float(rng.uniform(0.06, table.depth - 0.06)),
+                float(rng.uniform(-math.pi, math.pi)),
+                scale,
+                variant,
+            )
+            h = hull(cand)
+            if h[:, 0].min() < 0.02 or h[:, 1].min() < 0.02:
+                continue
+            if h[:, 0].max() > table.width - 0.02 or h[:, 1].max() > table.depth - 0.02:
+                continue
+            if any(_hull_distance(h, other) < OBJECT_GAP for other in hulls):
+                continue
+            if not _grasp_options(cand, g):
+                continue
+            trial = Scene(table=table, lighting=lighting, objects=(*objects, cand))
+            try:
+                sample_start_pose(trial, cand.id, g, cam, _rng_for(seed, 1, cand.id), tries=40)
+            except SceneError:
+                continue
+            objects.append(cand)
+            hulls.append(h)
+            break
+    if len(objects) < lo:
+        raise SceneError(f"seed {seed}: could place only {len(objects)} objects (need {lo})")
+    scene = Scene(table=table, lighting=lighting, objects=tuple(objects))
+    return GraspScene(scene=scene, q0=None, source=f"seed:{seed}", seed=seed)
+
+
+def sample_start_pose(
+    scene: Scene,
+    target_id: int,
+    geometry: ArmGeometry,
+    camera: EyeInHandCamera,
+    rng: np.random.Generator,
+    tries: int = 300,
+    round_target: bool | None = None,
+) -> NDArray[np.float64]:
+    """Joint angles that show the whole target in view, from which a grasp is reachable.
+
+    The target appears at a random pixel in the upper-middle of the image (u in [W/4, 3W/4],
+    v in [H/5, 3H/5]: the servo has to bring it down to the grasp point at 4H/5) with the
+    gripper heading within 50 degrees of a grasp heading on the same elbow branch as a feasible
+    grasp; ``round_target`` (default: the outline's axis ratio below 1.2) means any heading.
+    """
+    obj = scene.object(target_id)
+    if round_target is None:
+        _, length, width = _local_axis(obj.kind, obj.colour, obj.variant % N_VARIANTS)
+        round_target = length / max(width, 1e-9) < 1.2
+    h_px, w_px = camera.size
+    outline = hull(obj)
+    options = _grasp_options(obj, geometry)
+    if not options:
+        raise SceneError(
+            f"object {obj.id} ({obj.kind}) at ({obj.x:.3f}, {obj.y:.3f}) cannot be grasped "
+            "across its narrow side from any reachable pose: move it"
+        )
+    for _ in range(tries):
+        hg, elbow = options[0] if rng.random() < 0.7 else options[int(rng.integers(len(options)))]
+        if round_target:
+            h0 = wrap_angle(_outward(geometry, obj.x, obj.y) + rng.uniform(-0.6, 0.6))
+        else:
+            h0 = wrap_angle(hg + math.radians(rng.uniform(-50.0, 50.0)))
+        u = rng.uniform(0.25, 0.75) * w_px
+        v = rng.uniform(0.2, 0.6) * h_px
+        # where the target's centre appears relative to the grasp point, for this heading
+        at_origin = camera.pose((0.0, 0.0, h0))
+        rel = unproject(homography(at_origin, camera.size, fov_deg=camera.mount.fov_deg), [[u, v]])
+        g0 = (obj.x - rel[0, 0], obj.y - rel[0, 1], h0)
+        q0 = _ik(geometry, g0, elbow)
+        if q0 is None:
+            continue
+        px = camera.project(g0, outline)
+        m = 4.0
+        if px[:, 0].min() < m or px[:, 1].min() < m:
+            continue
+        if px[:, 0].max() > w_px - 1 - m or px[:, 1].max() > h_px - 1 - m:
+            continue
+        return q0
+    raise SceneError(
+        f"found no start pose with the {obj.kind} (id {obj.id}) at ({obj.x:.3f}, {obj.y:.3f}) "
+        f"in view after {tries} tries: move it closer to the middle of the arm's reach"
+    )
+
+
+# -------------------------------------------------------------------------------- JSON
+
+
+def _finite(where: str, v: Any) -> float:
+    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+        raise SceneError(f"{where}: expected a finite number, got {v!r}")
+    return float(v)
+
+
+def grasp_scene_from_json(
+    data: str | bytes | Mapping[str, Any],
+    source: str = "<json>",
+    geometry: ArmGeometry | None = None,
+) -> GraspScene:
+    """Parse and validate a grasp scene (see the module docstring for the format)."""
+    g = geometry if geometry is not None else ArmGeometry()
+    if isinstance(data, str | bytes):
+        try:
+            d = json.loads(data)
+        except json.JSONDecodeError as exc:
+            raise SceneError(f"{source}: scene JSON does not parse: {exc}") from None
+    else:
+        d = data
+    if not isinstance(d, Mapping):
+        raise SceneError(f"{source}: expected a JSON object, got {type(d).__name__}")
+    d = dict(d)
+    q0_raw = d.pop("q0", None)
+    seed_raw = d.pop("seed", 0)
+    if isinstance(seed_raw, bool) or not isinstance(seed_raw, int) or seed_raw < 0:
+        raise SceneError(f"{source}: seed must be an integer >= 0, got {seed_raw!r}")
+    objs = d.get("objects")
+    if isinstance(objs, list):
+        fixed = []
+        for i, od in enumerate(objs):
+            if not isinstance(od, Mapping):
+                raise SceneError(f"{source}: objects[{i}]: expected an object, got {od!r}")
+            od = dict(od)
+            od.setdefault("id", i)
+            if "pose" in od:
+                pose = od.pop("pose")
+                clash = sorted({"x", "y", "theta"} & set(od))
+                if clash:
+                    raise SceneError(
+                        f"{source}: objects[{i}] gives both pose and {clash}: use one or the other"
+                    )
+                if not isinstance(pose, list) or len(pose) not in (2, 3):
+                    raise SceneError(
+                        f"{source}: objects[{i}].pose must be [x, y] or [x, y, theta] (m, rad), "
+                        f"got {pose!r}"
+                    )
+                od["x"], od["y"] = pose[0], pose[1]
+                if len(pose) == 3:
+                    od["theta"] = pose[2]
+            fixed.append(od)
+        d["objects"] = fixed
+    try:
+        scene = scene_from_dict(d)
+    except SceneError as exc:
+        raise SceneError(f"{source}: {exc}") from None
+    if not scene.objects:
+        raise SceneError(f"{source}: the scene has no objects; add at least the target")
+    q0: tuple[float, float, float] | None = None
+    if q0_raw is not None:
+        if not isinstance(q0_raw, list) or len(q0_raw) != 3:
+            raise SceneError(f"{source}: q0 must be a list of 3 joint angles (rad), got {q0_raw!r}")
+        q = tuple(_finite(f"{source}: q0[{i}]", v) for i, v in enumerate(q0_raw))
+        if not g.within_limits(q):
+            raise SceneError(
+                f"{source}: q0 {list(q)} is outside the joint limits {list(g.joint_limits)}"
+            )
+        q0 = (q[0], q[1], q[2])
+    hulls = [(o, hull(o)) for o in scene.objects]
+    for i, (a, ha) in enumerate(hulls):
+        for b, hb in hulls[i + 1 :]:
+            if _hull_distance(ha, hb) <= 0.0:
+                raise SceneError(
+                    f"{source}: objects {a.id} ({a.kind}) and {b.id} ({b.kind}) overlap; "
+                    "physics needs them apart: move one"
+                )
+    return GraspScene(scene=scene, q0=q0, source=source, seed=seed_raw)
+
+
+def load_grasp_scene(spec: str, geometry: ArmGeometry | None = None) -> GraspScene:
+    """``seed:S`` or the path of a grasp-scene JSON file."""
+    if spec.startswith("seed:"):
+        text = spec[5:]
+        if not text.isdigit():
+            raise SceneError(f"scene {spec!r}: the seed must be an integer >= 0, e.g. seed:3")
+        return sample_grasp_scene(int(text), geometry)
+    path = Path(spec)
+    if not path.is_file():
+        raise SceneError(
+            f"scene {spec!r} is neither seed:S nor an existing JSON file (looked for {path})"
+        )
+    return grasp_scene_from_json(path.read_text(encoding="utf-8"), str(path), geometry)
