@@ -20,7 +20,7 @@ test: setup
 	$(BIN)/python -m pytest -q
 
 demo: setup
-	$(BIN)/python -m services.demo
+	$(BIN)/python -m services.launcher.demo
 
 lint: setup
 	$(BIN)/ruff check services tests bench

@@ -18,6 +18,21 @@ from services import __version__
 ROOMS = ("segmenter", "composer", "servo", "sim", "gateway", "bus", "launcher")
 
 
+def subcommand_group(
+    sub: argparse._SubParsersAction, name: str, **kw: str
+) -> argparse._SubParsersAction:
+    """The sub-command group ``name`` (e.g. ``data``, ``sim``): created here, or joined if
+    another room registered it first, so several rooms can add actions to one group."""
+    parser = sub.choices.get(name)
+    if parser is None:
+        parser = sub.add_parser(name, **kw)
+        return parser.add_subparsers(dest=f"{name}_command", required=True, metavar="ACTION")
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            return action
+    raise RuntimeError(f"command {name!r} exists but is not a group of sub-commands")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="promptservo",

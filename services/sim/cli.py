@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import argparse
 
+from services.cli import subcommand_group
+
 
 def _data_render(args: argparse.Namespace) -> int:
     from services.sim.world.dataset import run_data_render_command
@@ -58,21 +60,8 @@ def _loop_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON object on the last line")
 
 
-def _group(sub: argparse._SubParsersAction, name: str, **kw: str) -> argparse._SubParsersAction:
-    """The sub-command group ``name`` (e.g. ``data``): created here, or joined if another room
-    registered it first, so several rooms can add ``data`` actions."""
-    parser = sub.choices.get(name)
-    if parser is None:
-        parser = sub.add_parser(name, **kw)
-        return parser.add_subparsers(dest=f"{name}_command", required=True, metavar="ACTION")
-    for action in parser._actions:
-        if isinstance(action, argparse._SubParsersAction):
-            return action
-    raise RuntimeError(f"command {name!r} exists but is not a group of sub-commands")
-
-
 def register(sub: argparse._SubParsersAction) -> None:
-    data = _group(
+    data = subcommand_group(
         sub,
         "data",
         help="make and inspect datasets",
@@ -101,7 +90,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_data_render)
 
-    sim = _group(
+    sim = subcommand_group(
         sub,
         "sim",
         help="closed-loop grasping in the simulator",

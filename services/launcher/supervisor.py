@@ -1,0 +1,231 @@
+"""Process supervision for ``promptservo up``: start services as separate OS processes, stream
+their logs with a ``[name]`` prefix, wait until each is ready, and stop them all cleanly.
+
+Each child gets its own process group (``start_new_session``), so a Ctrl-C in the terminal
+reaches only the supervisor, which then stops the children in reverse start order: SIGTERM to
+each group, a grace period, SIGKILL for stragglers. Readiness is a probe per process (a
+callable: a TCP port that accepts, a liveliness token on the bus) checked until a deadline; a
+process that dies or does not become ready is reported by name with its last log lines.
+
+Only the standard library; the bus-specific probes are passed in by the caller.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import IO, TextIO
+
+__all__ = [
+    "ProcessSpec",
+    "StartupError",
+    "Supervisor",
+    "port_open",
+]
+
+Probe = Callable[[], bool]
+
+
+class StartupError(RuntimeError):
+    """A child did not come up; the message names it and quotes its last log lines."""
+
+
+def port_open(host: str, port: int, timeout: float = 0.2) -> bool:
+    """Whether something accepts TCP connections on ``host:port``."""
+    try:
+        with socket.create_connection((host, port), timeout=timeout):
+            return True
+    except OSError:
+        return False
+
+
+@dataclass(frozen=True)
+class ProcessSpec:
+    """One child: its name (the log prefix), command line, extra environment, readiness."""
+
+    name: str
+    argv: Sequence[str]
+    env: Mapping[str, str] = field(default_factory=dict)
+    ready: Probe | None = None
+    """True once the child serves; None: ready as soon as it runs."""
+    cwd: str | None = None
+
+
+@dataclass
+class _Child:
+    spec: ProcessSpec
+    proc: subprocess.Popen[bytes]
+    tail: deque[str]
+    pump: threading.Thread
+    ready: bool = False
+
+
+class Supervisor:
+    """Starts, watches and stops a set of child processes."""
+
+    def __init__(
+        self,
+        sink: TextIO | None = None,
+        *,
+        tail_lines: int = 30,
+        grace_s: float = 5.0,
+    ) -> None:
+        self._sink = sink if sink is not None else sys.stdout
+        self._tail_lines = tail_lines
+        self.grace_s = grace_s
+        self._children: list[_Child] = []
+        self._lock = threading.Lock()
+
+    # ------------------------------------------------------------------ logs
+
+    def emit(self, name: str, line: str) -> None:
+        """Write one prefixed line to the sink (thread-safe)."""
+        with self._lock:
+            self._sink.write(f"[{name}] {line}\n")
+            self._sink.flush()
+
+    def _pump(self, name: str, stream: IO[bytes], tail: deque[str]) -> None:
+        for raw in iter(stream.readline, b""):
+            line = raw.decode("utf-8", "replace").rstrip("\r\n")
+            tail.append(line)
+            self.emit(name, line)
+        stream.close()
+
+    # ------------------------------------------------------------------ lifecycle
+
+    @property
+    def names(self) -> list[str]:
+        return [c.spec.name for c in self._children]
+
+    def pid(self, name: str) -> int:
+        return self._child(name).proc.pid
+
+    def tail(self, name: str) -> list[str]:
+        """The last log lines of a child (up to ``tail_lines``)."""
+        return list(self._child(name).tail)
+
+    def _child(self, name: str) -> _Child:
+        for c in self._children:
+            if c.spec.name == name:
+                return c
+        raise KeyError(f"no child named {name!r}; children: {self.names}")
+
+    def start(self, spec: ProcessSpec) -> None:
+        """Start one child in its own process group, its output pumped to the sink."""
+        if spec.name in self.names:
+            raise ValueError(f"a child named {spec.name!r} is already started")
+        env = dict(os.environ)
+        env.update(spec.env)
+        env.setdefault("PYTHONUNBUFFERED", "1")
+        try:
+            proc = subprocess.Popen(
+                list(spec.argv),
+                stdin=subprocess.DEVNULL,
+                stdout=subprocess.PIPE,
+                stderr=subprocess.STDOUT,
+                env=env,
+                cwd=spec.cwd,
+                start_new_session=True,
+            )
+        except OSError as exc:
+            raise StartupError(f"cannot start {spec.name} ({' '.join(spec.argv)}): {exc}") from None
+        tail: deque[str] = deque(maxlen=self._tail_lines)
+        assert proc.stdout is not None
+        pump = threading.Thread(
+            target=self._pump, args=(spec.name, proc.stdout, tail), name=f"log:{spec.name}"
+        )
+        pump.daemon = True
+        pump.start()
+        self._children.append(_Child(spec, proc, tail, pump))
+
+    def _failure(self, child: _Child, what: str) -> StartupError:
+        time.sleep(0.1)  # let the pump catch the last lines
+        lines = "\n".join(f"    {line}" for line in child.tail) or "    (no output)"
+        return StartupError(f"{child.spec.name} {what}; its last log lines:\n{lines}")
+
+    def wait_ready(
+        self,
+        timeout: float,
+        names: Sequence[str] | None = None,
+        *,
+        stop: threading.Event | None = None,
+        poll_s: float = 0.1,
+    ) -> None:
+        """Block until every (named) child is ready; ``StartupError`` naming the first that
+        exits or is still not ready at the deadline."""
+        wanted = [self._child(n) for n in names] if names is not None else list(self._children)
+        deadline = time.monotonic() + timeout
+        while True:
+            pending = []
+            for c in wanted:
+                code = c.proc.poll()
+                if code is not None:
+                    raise self._failure(c, f"exited with status {code} before it was ready")
+                if not c.ready:
+                    c.ready = c.spec.ready is None or bool(c.spec.ready())
+                if not c.ready:
+                    pending.append(c)
+            if not pending:
+                return
+            if stop is not None and stop.is_set():
+                raise StartupError("interrupted while waiting for the services to come up")
+            if time.monotonic() >= deadline:
+                names_left = ", ".join(c.spec.name for c in pending)
+                raise self._failure(
+                    pending[0], f"did not come up within {timeout:g} s (not ready: {names_left})"
+                )
+            time.sleep(poll_s)
+
+    def exited(self) -> list[tuple[str, int]]:
+        """Children that have exited, with their status."""
+        return [(c.spec.name, code) for c in self._children if (code := c.proc.poll()) is not None]
+
+    def watch(self, stop: threading.Event, poll_s: float = 0.2) -> tuple[str, int] | None:
+        """Block until ``stop`` is set (None) or a child exits (its name and status)."""
+        while not stop.wait(poll_s):
+            gone = self.exited()
+            if gone:
+                return gone[0]
+        return None
+
+    def stop(self, grace_s: float | None = None) -> dict[str, int]:
+        """SIGTERM every child's group (last started first), wait up to ``grace_s``, SIGKILL
+        the stragglers; returns each child's exit status (negative: killed by that signal)."""
+        grace = self.grace_s if grace_s is None else grace_s
+        for c in reversed(self._children):
+            if c.proc.poll() is None:
+                _signal_group(c.proc, signal.SIGTERM)
+        deadline = time.monotonic() + grace
+        for c in reversed(self._children):
+            left = max(0.0, deadline - time.monotonic())
+            try:
+                c.proc.wait(left)
+            except subprocess.TimeoutExpired:
+                self.emit(c.spec.name, f"still running {grace:g} s after SIGTERM: killing it")
+                _signal_group(c.proc, signal.SIGKILL)
+                c.proc.wait()
+        for c in self._children:
+            # the child is gone; stragglers in its group (its own children) go too
+            _signal_group(c.proc, signal.SIGKILL)
+            c.pump.join(2.0)
+        return {c.spec.name: int(c.proc.returncode) for c in self._children}
+
+    def __enter__(self) -> Supervisor:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+
+def _signal_group(proc: subprocess.Popen[bytes], sig: signal.Signals) -> None:
+    with contextlib.suppress(ProcessLookupError, PermissionError):
+        os.killpg(proc.pid, sig)

@@ -1,0 +1,231 @@
+"""``promptservo up``: the router and every service as separate OS processes on this machine.
+
+Order: the router (ready when its port accepts), then segmenter(s), composer, servo, sim and
+the gateway, all joining the router as Zenoh clients with multicast off (what works across
+hosts works here). A service is ready when its liveliness token
+``promptservo/alive/<service>/<instance>`` is seen (instance ids are given explicitly, so the
+right process is checked); the gateway also when its HTTP port accepts. The first child that
+exits early or is not ready in time is named, with its last log lines. Then the supervisor
+streams their prefixed logs until Ctrl-C / SIGTERM or a child dies, and stops them all.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import threading
+from collections.abc import Callable
+from pathlib import Path
+
+from services.launcher.supervisor import ProcessSpec, StartupError, Supervisor, port_open
+
+__all__ = ["add_arguments", "build_specs", "run_up"]
+
+LOOPBACK = "127.0.0.1"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--robots", type=int, default=1, help="simulated robots (1)")
+    p.add_argument("--port", type=int, default=7447, help="Zenoh router port on 127.0.0.1 (7447)")
+    p.add_argument("--gateway-port", type=int, default=8000, help="REST gateway port (8000)")
+    p.add_argument(
+        "--gateway-host", default=LOOPBACK, help="REST gateway address (127.0.0.1; 0.0.0.0: all)"
+    )
+    p.add_argument(
+        "--out", default="runs/sim", metavar="DIR", help="sim videos and plots (runs/sim)"
+    )
+    p.add_argument("--scene", default="seed:0", help="sim scene: seed:S (robot i: S+i) or FILE")
+    p.add_argument("--segmenters", type=int, default=1, help="segmenter instances (1)")
+    p.add_argument("--device", default="cpu", help="segmenter torch device (cpu)")
+    p.add_argument("--checkpoint", default=None, metavar="DIR", help="segmenter model folder")
+    p.add_argument(
+        "--oracle",
+        action="store_true",
+        help="debug: the segmenter asks the sim for ground-truth masks instead of the model",
+    )
+    p.add_argument("--rate", type=float, default=10.0, help="sim camera/joint rate in Hz (10)")
+    p.add_argument("--no-gateway", action="store_true", help="do not start the gateway (bus only)")
+    p.add_argument(
+        "--gateway-log-level",
+        default="warning",
+        choices=("critical", "error", "warning", "info", "debug"),
+        help="gateway log level (warning: no access log lines in the stream)",
+    )
+    p.add_argument(
+        "--startup-timeout",
+        type=float,
+        default=120.0,
+        metavar="S",
+        help="how long every service may take to come up (120 s)",
+    )
+
+
+def _bus_flags(port: int) -> list[str]:
+    return [
+        "--mode",
+        "client",
+        "--connect",
+        f"tcp/{LOOPBACK}:{port}",
+        "--no-multicast",
+        "--connect-wait",
+        "15",
+    ]
+
+
+LiveProbe = Callable[[str, str], bool]
+"""``(service, instance) -> alive?``"""
+
+
+def build_specs(
+    args: argparse.Namespace, live: LiveProbe, python: str = sys.executable
+) -> list[ProcessSpec]:
+    """The children of ``up``, router first; ``live`` answers their liveliness probes."""
+    port = int(args.port)
+    bus = _bus_flags(port)
+    m = [python, "-m"]
+    specs = [
+        ProcessSpec(
+            "router",
+            [*m, "services", "router", "--listen", f"tcp/{LOOPBACK}:{port}", "--no-multicast"],
+            ready=lambda: port_open(LOOPBACK, port),
+        )
+    ]
+
+    def probe(service: str, instance: str) -> Callable[[], bool]:
+        return lambda: live(service, instance)
+
+    for i in range(int(args.segmenters)):
+        inst = f"segmenter-{i}"
+        argv = [*m, "services.segmenter", "--instance", inst, "--device", args.device, *bus]
+        if args.oracle:
+            argv.append("--oracle")
+        elif args.checkpoint:
+            argv += ["--checkpoint", args.checkpoint]
+        name = "segmenter" if args.segmenters == 1 else inst
+        specs.append(ProcessSpec(name, argv, ready=probe("segmenter", inst)))
+    specs.append(
+        ProcessSpec(
+            "composer",
+            [*m, "services.composer", "--instance", "composer-0", *bus],
+            ready=probe("composer", "composer-0"),
+        )
+    )
+    specs.append(
+        ProcessSpec(
+            "servo",
+            [*m, "services.servo", "--instance", "servo-0", *bus],
+            ready=probe("servo", "servo-0"),
+        )
+    )
+    specs.append(
+        ProcessSpec(
+            "sim",
+            [
+                *m,
+                "services.sim",
+                "--instance",
+                "sim-0",
+                "--robots",
+                str(args.robots),
+                "--scene",
+                args.scene,
+                "--rate",
+                str(args.rate),
+                "--out",
+                str(Path(args.out)),
+                *bus,
+            ],
+            ready=probe("sim", "sim-0"),
+        )
+    )
+    if not args.no_gateway:
+        gport = int(args.gateway_port)
+        host = LOOPBACK if args.gateway_host in ("0.0.0.0", "::") else args.gateway_host
+        gw_live = probe("gateway", "gateway-0")
+        specs.append(
+            ProcessSpec(
+                "gateway",
+                [
+                    *m,
+                    "services.gateway",
+                    "--instance",
+                    "gateway-0",
+                    "--host",
+                    args.gateway_host,
+                    "--port",
+                    str(gport),
+                    "--log-level",
+                    args.gateway_log_level,
+                    *bus,
+                ],
+                ready=lambda: port_open(host, gport) and gw_live(),
+            )
+        )
+    return specs
+
+
+def run_up(args: argparse.Namespace, stop: threading.Event | None = None) -> int:
+    """Start everything, wait until live, stream logs until stopped; returns an exit status."""
+    from services.bus.runtime import LivelinessWatcher, ShutdownFlag, install_signal_handlers
+    from services.bus.session import BusSettings, open_session
+
+    if args.robots < 1 or args.segmenters < 1:
+        print("promptservo up: --robots and --segmenters must be >= 1", file=sys.stderr)
+        return 2
+    flag: ShutdownFlag | threading.Event = stop if stop is not None else install_signal_handlers()
+    sup = Supervisor()
+    watchers: dict[str, LivelinessWatcher] = {}
+    session = None
+
+    def live(service: str, instance: str) -> bool:
+        if session is None:
+            return False
+        w = watchers.get(service)
+        if w is None:
+            w = watchers[service] = LivelinessWatcher(session, service)
+        return instance in w.instances
+
+    specs = build_specs(args, live)
+    code = 0
+    try:
+        router, rest = specs[0], specs[1:]
+        sup.start(router)
+        sup.wait_ready(min(30.0, args.startup_timeout), ["router"], stop=flag)  # type: ignore[arg-type]
+        settings = BusSettings(
+            mode="client",
+            connect=(f"tcp/{LOOPBACK}:{args.port}",),
+            multicast=False,
+            connect_wait_s=10.0,
+        )
+        session = open_session(settings)
+        for spec in rest:
+            sup.start(spec)
+        sup.wait_ready(args.startup_timeout, stop=flag)  # type: ignore[arg-type]
+        where = (
+            f"; REST API at http://{args.gateway_host}:{args.gateway_port} (docs: /docs)"
+            if not args.no_gateway
+            else ""
+        )
+        sup.emit("up", f"all {len(specs)} processes are live{where}; Ctrl-C stops them")
+        gone = sup.watch(flag)  # type: ignore[arg-type]
+        if gone is not None:
+            name, status = gone
+            sup.emit("up", f"{name} exited with status {status}: stopping everything")
+            code = 1
+    except StartupError as exc:
+        if flag.is_set():  # stopped (Ctrl-C, SIGTERM) while the services were coming up
+            code = 0
+        else:
+            print(f"promptservo up: {exc}", file=sys.stderr, flush=True)
+            code = 1
+    except KeyboardInterrupt:
+        code = 130
+    finally:
+        sup.emit("up", "stopping")
+        for w in watchers.values():
+            w.close()
+        if session is not None:
+            session.close()
+        statuses = sup.stop()
+        sup.emit("up", "stopped: " + ", ".join(f"{k}={v}" for k, v in statuses.items()))
+    return code

@@ -1,0 +1,355 @@
+"""The segmenter service: camera frames of robots with an active task -> masks, with that
+task's prompt, the newest frame of each owned robot batched into one forward pass.
+
+Bus wiring:
+
+* subscribes ``promptservo/robots/*/task`` and ``.../status`` (FIFO): which robots have an
+  active task, and its prompt (a task ends on cancel or on a terminal status);
+* watches ``promptservo/alive/segmenter/*``: the live instances. Each robot with an active task
+  is owned by one of them, by rendezvous hashing (:func:`~services.bus.runtime.rendezvous_owner`)
+  over the live set, computed by every instance alike with no coordination; when an instance
+  dies its liveliness token goes, and the survivors take over its robots at their next loop;
+* subscribes ``promptservo/robots/<robot>/camera`` only for owned robots, each a newest-wins
+  ring of one, so a slow model always segments the freshest frame;
+* publishes ``promptservo/robots/<robot>/mask``; liveliness ``promptservo/alive/segmenter/<id>``;
+* answers ``promptservo/info/segmenter/<id>`` with the robots it serves and the tasks it knows,
+  which an instance started later adopts, so it can take its share of robots at once.
+
+``--oracle`` replaces the model with the simulator's ground truth
+(:mod:`services.sim.oracle`), for debugging the pipeline and the controller only.
+
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import socket
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from services import __version__
+from services.bus import keys
+from services.bus.messages import (
+    CameraFrame,
+    FrameCounter,
+    MaskFrame,
+    SegmentReply,
+    SegmentRequest,
+    ServiceInfo,
+    TaskSpec,
+    TaskStatus,
+)
+from services.bus.runtime import (
+    FifoSubscriber,
+    LatestSubscriber,
+    LivelinessWatcher,
+    MessagePublisher,
+    Responder,
+    ShutdownFlag,
+    declare_liveliness,
+    declare_publisher,
+    default_instance_id,
+    install_signal_handlers,
+    query_info,
+    rendezvous_owner,
+    request,
+)
+from services.bus.session import BusSettings, add_bus_arguments, open_session
+
+__all__ = ["SERVICE", "ActiveTasks", "add_arguments", "main", "owned_robots", "run", "serve"]
+
+SERVICE = "segmenter"
+log = logging.getLogger("promptservo.segmenter")
+
+Predictor = Callable[[list[CameraFrame], list[str]], list[np.ndarray]]
+"""Frames + prompts -> float32 probability maps in [0, 1], one per frame."""
+
+
+@dataclass(frozen=True)
+class Active:
+    task_id: str
+    prompt: str
+
+
+class ActiveTasks:
+    """Robot -> its active task, from TaskSpec and TaskStatus messages (idempotent).
+
+    Thread-safe: the service thread updates it, the info responder reads :meth:`snapshot`.
+    """
+
+    def __init__(self, remember: int = 1024) -> None:
+        self._active: dict[str, Active] = {}
+        self._ended: dict[str, None] = {}
+        self._remember = remember
+        self._lock = threading.Lock()
+
+    def snapshot(self) -> dict[str, dict[str, str]]:
+        """``robot -> {"task_id", "prompt"}``: what this instance serves, for a newcomer."""
+        with self._lock:
+            return {r: {"task_id": a.task_id, "prompt": a.prompt} for r, a in self._active.items()}
+
+    def adopt(self, snapshot: object) -> int:
+        """Take over a peer's :meth:`snapshot` (robots not known here); returns how many."""
+        if not isinstance(snapshot, dict):
+            return 0
+        n = 0
+        with self._lock:
+            for robot, entry in snapshot.items():
+                if not isinstance(entry, dict) or robot in self._active:
+                    continue
+                tid, prompt = entry.get("task_id"), entry.get("prompt")
+                if isinstance(tid, str) and isinstance(prompt, str) and tid not in self._ended:
+                    self._active[str(robot)] = Active(tid, prompt)
+                    n += 1
+        return n
+
+    def _forget(self, task_id: str) -> None:
+        with self._lock:
+            self._forget_locked(task_id)
+
+    def _forget_locked(self, task_id: str) -> None:
+        self._ended[task_id] = None
+        while len(self._ended) > self._remember:
+            self._ended.pop(next(iter(self._ended)))
+        for robot, act in list(self._active.items()):
+            if act.task_id == task_id:
+                del self._active[robot]
+
+    def on_task(self, spec: TaskSpec) -> None:
+        if spec.action == "cancel":
+            self._forget(spec.task_id)
+        else:
+            with self._lock:
+                if spec.task_id not in self._ended and spec.robot not in self._active:
+                    self._active[spec.robot] = Active(spec.task_id, spec.prompt)
+
+    def on_status(self, status: TaskStatus) -> None:
+        if status.terminal:
+            self._forget(status.task_id)
+
+    def get(self, robot: str) -> Active | None:
+        with self._lock:
+            return self._active.get(robot)
+
+    @property
+    def robots(self) -> list[str]:
+        with self._lock:
+            return sorted(self._active)
+
+
+def owned_robots(robots: Sequence[str], instances: frozenset[str], me: str) -> list[str]:
+    """The robots this instance serves among ``robots``, given the live ``instances``."""
+    live = instances | {me}
+    return [r for r in robots if rendezvous_owner(r, live) == me]
+
+
+def model_predictor(checkpoint: str | None, device: str, batch_size: int) -> Predictor:
+    """The CLIPUNetr model as a predictor (imports torch here, not at module import)."""
+    from services.segmenter.inference import Segmenter, default_model_dir
+
+    path = checkpoint or str(default_model_dir())
+    if not os.path.isdir(path):
+        raise SystemExit(
+            f"segmenter: no model at {path}: train one (see the README) or pass --checkpoint DIR "
+            "(or --oracle to debug the pipeline with the simulator's ground truth)"
+        )
+    seg = Segmenter.load(path, device=device, batch_size=batch_size)
+    log.info("model %s loaded on %s (input %s)", path, device, seg.size)
+
+    def predict(frames: list[CameraFrame], prompts: list[str]) -> list[np.ndarray]:
+        return seg.predict([f.image for f in frames], prompts)
+
+    return predict
+
+
+def oracle_predictor(session: object, timeout: float = 2.0) -> Predictor:
+    """Ground truth from the simulator, one request per frame (see :mod:`services.sim.oracle`)."""
+    from services.sim.oracle import oracle_key
+
+    def predict(frames: list[CameraFrame], prompts: list[str]) -> list[np.ndarray]:
+        out = []
+        for f, p in zip(frames, prompts, strict=True):
+            req = SegmentRequest(
+                robot=f.robot,
+                frame_id=f.frame_id,
+                stamp_ns=f.stamp_ns,
+                image=f.image,
+                prompt=p,
+                encoding="raw",
+            )
+            reply = request(session, oracle_key(f.robot), req, SegmentReply, timeout)  # type: ignore[arg-type]
+            out.append(reply.prob.astype(np.float32) / 255.0)
+        return out
+
+    return predict
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--instance", default=None, help="instance id (default: segmenter-HOST-PID)"
+    )
+    parser.add_argument(
+        "--checkpoint",
+        default=None,
+        metavar="DIR",
+        help="model folder (default: $PROMPTSERVO_MODEL or models/tabletop-tiny)",
+    )
+    parser.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:1 (cpu)")
+    parser.add_argument(
+        "--batch-size", type=int, default=8, help="most frames per forward pass (8)"
+    )
+    parser.add_argument(
+        "--oracle",
+        action="store_true",
+        help="debug mode: ask the simulator for ground-truth masks instead of running a model",
+    )
+    parser.add_argument(
+        "--mask-encoding",
+        choices=("raw", "png"),
+        default="raw",
+        help="wire codec of the masks (raw: fastest on one host; png: ~10x smaller)",
+    )
+    parser.add_argument("--log-level", default="INFO", help="logging level (INFO)")
+    add_bus_arguments(parser)
+
+
+def run(args: argparse.Namespace, stop: ShutdownFlag | threading.Event) -> int:
+    settings = BusSettings.from_args(args)
+    instance = args.instance or default_instance_id(SERVICE)
+    session = open_session(settings)
+    predictor = (
+        oracle_predictor(session)
+        if args.oracle
+        else model_predictor(args.checkpoint, args.device, args.batch_size)
+    )
+    table = ActiveTasks()
+    counter = FrameCounter()
+    tasks = FifoSubscriber(session, keys.all_robots_key("task"), TaskSpec)
+    statuses = FifoSubscriber(session, keys.all_robots_key("status"), TaskStatus)
+    watcher = LivelinessWatcher(session, SERVICE)
+    cameras: dict[str, LatestSubscriber[CameraFrame]] = {}
+    pubs: dict[str, MessagePublisher] = {}
+    # A newcomer learns the tasks already running from its peers' info (subscribed to tasks
+    # and statuses first, so nothing that ends meanwhile is missed): without them it could own
+    # a robot by hashing whose task it never saw, and nobody would segment that robot.
+    adopted = 0
+    for peer in query_info(session, SERVICE, timeout=1.0):
+        if peer.instance != instance:
+            adopted += table.adopt(peer.details.get("active"))
+    if adopted:
+        log.info("adopted %d running task(s) from the live segmenters", adopted)
+    owned: list[str] = []
+    started = time.time_ns()
+
+    def describe(_: object) -> ServiceInfo:
+        return ServiceInfo(
+            service=SERVICE,
+            instance=instance,
+            version=__version__,
+            pid=os.getpid(),
+            host=socket.gethostname(),
+            started_ns=started,
+            robots=tuple(owned),
+            details={
+                "oracle": bool(args.oracle),
+                "device": args.device,
+                "active": table.snapshot(),
+            },
+        )
+
+    info = Responder(session, keys.info_key(SERVICE, instance), None, describe)
+    token = declare_liveliness(session, SERVICE, instance)
+    mode = "oracle (simulator ground truth)" if args.oracle else f"model on {args.device}"
+    log.info("segmenter %s up, %s (%s)", instance, mode, settings.describe())
+    segmented = 0
+    try:
+        while not stop.is_set():
+            while (spec := tasks.try_recv()) is not None:
+                table.on_task(spec)
+            while (st := statuses.try_recv()) is not None:
+                table.on_status(st)
+            now_owned = owned_robots(table.robots, watcher.instances, instance)
+            if now_owned != owned:
+                log.info(
+                    "serving robots %s (live segmenters: %s)",
+                    now_owned or "none",
+                    ", ".join(sorted(watcher.instances | {instance})),
+                )
+                owned = now_owned
+            for robot in list(cameras):
+                if robot not in owned:
+                    cameras.pop(robot).close()
+            for robot in owned:
+                if robot not in cameras:
+                    cameras[robot] = LatestSubscriber(session, keys.camera_key(robot), CameraFrame)
+            frames: list[CameraFrame] = []
+            prompts: list[str] = []
+            tids: list[str] = []
+            for robot, sub in cameras.items():
+                frame = sub.try_recv()
+                act = table.get(robot)
+                if frame is not None and act is not None:
+                    frames.append(frame)
+                    prompts.append(act.prompt)
+                    tids.append(act.task_id)
+            if not frames:
+                stop.wait(0.002)
+                continue
+            try:
+                probs = predictor(frames, prompts)
+            except Exception as exc:  # a refused oracle request, a CUDA error: log, go on
+                log.warning("segmentation of %d frames failed: %s", len(frames), exc)
+                stop.wait(0.1)
+                continue
+            done_ns = time.time_ns()
+            for frame, prompt, tid, prob in zip(frames, prompts, tids, probs, strict=True):
+                pub = pubs.get(frame.robot)
+                if pub is None:
+                    pub = pubs[frame.robot] = declare_publisher(session, frame.robot, "mask")
+                pub.put(
+                    MaskFrame(
+                        robot=frame.robot,
+                        frame_id=counter(),
+                        stamp_ns=done_ns,
+                        source_frame_id=frame.frame_id,
+                        source_stamp_ns=frame.stamp_ns,
+                        prob=np.clip(np.rint(prob * 255.0), 0, 255).astype(np.uint8),
+                        prompt=prompt,
+                        segmenter=instance,
+                        latency_ms=max(0.0, (done_ns - frame.stamp_ns) / 1e6),
+                        task_id=tid,
+                        encoding=args.mask_encoding,
+                    )
+                )
+                segmented += 1
+    finally:
+        log.info("segmenter %s stopping after %d masks", instance, segmented)
+        token.undeclare()
+        for closable in (tasks, statuses, watcher, info, *cameras.values(), *pubs.values()):
+            closable.close()
+        session.close()
+    return 0
+
+
+def serve(args: argparse.Namespace) -> int:
+    """Entry point of ``promptservo segmenter``: logging, signals, run."""
+    logging.basicConfig(
+        level=getattr(logging, str(args.log_level).upper(), logging.INFO),
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+    )
+    return run(args, install_signal_handlers())
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m services.segmenter",
+        description="segment the camera frames of robots with an active task",
+    )
+    add_arguments(parser)
+    return serve(parser.parse_args(argv))

@@ -1,0 +1,329 @@
+"""The sim service: N simulated robots on the bus, each a :class:`~services.sim.robot.SimRobot`
+(the in-process loop's physics, eye-in-hand camera and grasp task).
+
+Bus wiring:
+
+* publishes ``promptservo/robots/<robot>/joints`` at ``--rate`` and ``.../camera`` at ``--rate``
+  while the robot has no task or no command came for ``--keepalive`` seconds; during a task a
+  frame (and joint state, same ``frame_id``) is published right after each applied command, so
+  the pipeline runs in lockstep with the physics as the in-process loop does;
+* subscribes ``.../command`` (FIFO: every command applied, in order), ``.../task`` (each task
+  starts an episode; see :mod:`services.sim.robot`), ``.../status`` (the servo's verdict ends
+  the recording) and ``.../mask`` (video frames and the error plot);
+* answers ``promptservo/oracle/<robot>`` with ground-truth masks (:mod:`services.sim.oracle`);
+* liveliness ``promptservo/alive/sim/<instance>``; the robot ids are ``robot-0`` ..
+  ``robot-{N-1}``, robot ``i`` over the scene ``seed:S+i`` (or the scene file for all).
+
+Each task's video (``video.mp4``), error plot (``error.png``) and ``report.json`` (the sim's
+grasp verdict, the servo's last status) go to ``--out/<robot>/<task id>/``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import socket
+import threading
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+from services import __version__
+from services.bus import keys
+from services.bus.messages import (
+    TERMINAL_STATES,
+    FrameCounter,
+    JointCommand,
+    MaskFrame,
+    SegmentReply,
+    SegmentRequest,
+    ServiceInfo,
+    TaskSpec,
+    TaskStatus,
+)
+from services.bus.session import BusSettings, add_bus_arguments
+
+__all__ = ["SERVICE", "add_arguments", "main", "robot_ids", "run", "scene_spec", "serve"]
+
+SERVICE = "sim"
+log = logging.getLogger("promptservo.sim")
+
+
+def robot_ids(n: int) -> list[str]:
+    """``robot-0`` .. ``robot-{n-1}``."""
+    return [f"robot-{i}" for i in range(n)]
+
+
+def scene_spec(scene: str, index: int) -> str:
+    """Robot ``index``'s scene: ``seed:S`` -> ``seed:S+index``; a file is shared by all."""
+    if scene.startswith("seed:") and scene[5:].isdigit():
+        return f"seed:{int(scene[5:]) + index}"
+    return scene
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--instance", default=None, help="instance id (default: sim-HOST-PID)")
+    parser.add_argument("--robots", type=int, default=1, help="number of robots (1)")
+    parser.add_argument(
+        "--scene", default="seed:0", help="seed:S (robot i gets seed S+i) or a scene JSON file"
+    )
+    parser.add_argument(
+        "--rate", type=float, default=10.0, help="joint-state (and idle camera) rate, Hz (10)"
+    )
+    parser.add_argument(
+        "--keepalive",
+        type=float,
+        default=1.0,
+        metavar="S",
+        help="during a task, re-publish the camera when no command came for this long (1 s)",
+    )
+    parser.add_argument(
+        "--control-period",
+        type=float,
+        default=0.3,
+        metavar="S",
+        help="simulated seconds per joint command, as in `sim run` (0.3)",
+    )
+    parser.add_argument(
+        "--noise", type=float, default=0.0, help="camera sensor noise sigma (0..1 units; 0)"
+    )
+    parser.add_argument(
+        "--camera-encoding",
+        choices=("raw", "png"),
+        default="raw",
+        help="wire codec of camera frames (raw: fastest on one host; png: smaller)",
+    )
+    parser.add_argument(
+        "--out",
+        default="runs/sim",
+        metavar="DIR",
+        help="per-task video, plot and report go to DIR/<robot>/<task> (runs/sim)",
+    )
+    parser.add_argument("--no-video", action="store_true", help="write plots and reports only")
+    parser.add_argument("--log-level", default="INFO", help="logging level (INFO)")
+    add_bus_arguments(parser)
+
+
+def run(args: argparse.Namespace, stop: threading.Event) -> int:
+    from services.bus.runtime import (
+        FifoSubscriber,
+        LatestSubscriber,
+        MessagePublisher,
+        Responder,
+        declare_liveliness,
+        declare_publisher,
+        default_instance_id,
+        serve_info,
+    )
+    from services.bus.session import open_session
+    from services.sim.loop import LoopConfig
+    from services.sim.oracle import oracle_key
+    from services.sim.robot import SimRobot
+    from services.sim.scenes import load_grasp_scene
+    from services.sim.world.scene import SceneError
+
+    if args.robots < 1:
+        raise SystemExit("sim: --robots must be >= 1")
+    if args.rate <= 0:
+        raise SystemExit("sim: --rate must be > 0 Hz")
+    settings = BusSettings.from_args(args)
+    instance = args.instance or default_instance_id(SERVICE)
+    out = Path(args.out)
+    config = LoopConfig(control_period=args.control_period, noise_sigma=args.noise)
+    robots: dict[str, SimRobot] = {}
+    for i, rid in enumerate(robot_ids(args.robots)):
+        spec = scene_spec(args.scene, i)
+        try:
+            gscene = load_grasp_scene(spec, config.geometry)
+        except SceneError as exc:
+            raise SystemExit(f"sim: {rid}: {exc}") from None
+        robots[rid] = SimRobot(rid, gscene, config, out, video=not args.no_video)
+        log.info("%s: scene %s: %s", rid, gscene.source, gscene.describe())
+
+    session = open_session(settings)
+    counter = FrameCounter()
+    cams: dict[str, MessagePublisher] = {}
+    joints: dict[str, MessagePublisher] = {}
+    for rid in robots:
+        cams[rid] = declare_publisher(session, rid, "camera")
+        joints[rid] = declare_publisher(session, rid, "joints")
+    commands = FifoSubscriber(session, keys.all_robots_key("command"), JointCommand, capacity=1024)
+    tasks = FifoSubscriber(session, keys.all_robots_key("task"), TaskSpec)
+    statuses = FifoSubscriber(session, keys.all_robots_key("status"), TaskStatus, capacity=1024)
+    masks = LatestSubscriber(session, keys.all_robots_key("mask"), MaskFrame, capacity=64)
+    lock = threading.Lock()  # the oracle answers from its own threads
+
+    def oracle(rid: str):  # type: ignore[no-untyped-def]
+        def answer(req: SegmentRequest | None) -> SegmentReply:
+            assert req is not None
+            t0 = time.perf_counter()
+            with lock:
+                mask = robots[rid].oracle_mask(req.frame_id, req.prompt)
+            return SegmentReply(
+                robot=rid,
+                frame_id=counter(),
+                request_frame_id=req.frame_id,
+                prob=mask,
+                prompt=req.prompt,
+                segmenter=instance,
+                latency_ms=(time.perf_counter() - t0) * 1e3,
+                encoding="raw",
+            )
+
+        return answer
+
+    responders = [
+        Responder(session, oracle_key(rid), SegmentRequest, oracle(rid)) for rid in robots
+    ]
+    info = serve_info(
+        session,
+        ServiceInfo(
+            service=SERVICE,
+            instance=instance,
+            version=__version__,
+            pid=os.getpid(),
+            host=socket.gethostname(),
+            robots=tuple(robots),
+            details={
+                "scene": args.scene,
+                "out": str(out),
+                # the servo clamps its commands to these, as the in-process loop does
+                "joint_limits": {
+                    rid: {
+                        "q_min": [float(v) for v in config.geometry.lower],
+                        "q_max": [float(v) for v in config.geometry.upper],
+                    }
+                    for rid in robots
+                },
+            },
+        ),
+    )
+    token = declare_liveliness(session, SERVICE, instance)
+    log.info("sim %s up with %s (%s)", instance, ", ".join(robots), settings.describe())
+    period_ns = int(1e9 / args.rate)
+    keepalive_ns = int(args.keepalive * 1e9)
+    next_due = dict.fromkeys(robots, 0)
+    last_cmd: dict[str, int] = dict.fromkeys(robots, 0)
+    seen_tasks: dict[str, None] = {}
+
+    def publish(rid: str, camera: bool) -> None:
+        fid = counter()
+        now = time.time_ns()
+        with lock:
+            robot = robots[rid]
+            if camera:  # a frame and its joint state share the frame id and the state's stamp
+                frame = robot.camera_frame(fid, args.camera_encoding)
+                js = robot.joint_state(fid, frame.stamp_ns)
+            else:
+                frame, js = None, robot.joint_state(fid, now)
+        joints[rid].put(js)
+        if frame is not None:
+            cams[rid].put(frame)
+
+    try:
+        while not stop.is_set():
+            busy = False
+            while (spec := tasks.try_recv()) is not None:
+                busy = True
+                robot = robots.get(spec.robot)
+                if robot is None or spec.task_id in seen_tasks or spec.action != "start":
+                    continue  # duplicates (the gateway re-sends) and cancels change nothing
+                seen_tasks[spec.task_id] = None
+                if robot.run is not None and robot.run.state not in TERMINAL_STATES:
+                    log.info("%s: task %s while %s runs: left to the servo", spec.robot,
+                             spec.task_id, robot.run.task_id)  # fmt: skip
+                    continue
+                with lock:
+                    note = robot.begin_task(
+                        spec.task_id, spec.prompt, spec.grasp, tuple(spec.constraints)
+                    )
+                last_cmd[spec.robot] = 0
+                log.info("%s task %s %r: %s", spec.robot, spec.task_id, spec.prompt, note)
+                publish(spec.robot, camera=True)
+            # every queued command first, then one frame per robot that moved: a frame published
+            # between two queued commands would show a state older than the second one
+            moved: dict[str, None] = {}
+            while (cmd := commands.try_recv()) is not None:
+                busy = True
+                robot = robots.get(cmd.robot)
+                if robot is None:
+                    continue
+                with lock:
+                    note = robot.apply(cmd)
+                if note:
+                    log.info("%s: %s", cmd.robot, note)
+                last_cmd[cmd.robot] = time.time_ns()
+                moved[cmd.robot] = None
+            for rid in moved:
+                publish(rid, camera=True)
+                next_due[rid] = time.time_ns() + period_ns
+            while (mask := masks.try_recv()) is not None:
+                robot = robots.get(mask.robot)
+                if robot is not None:
+                    try:
+                        with lock:
+                            robot.on_mask(mask)
+                    except Exception:
+                        log.exception("%s: recording a mask failed", mask.robot)
+            while (st := statuses.try_recv()) is not None:
+                robot = robots.get(st.robot)
+                if robot is None:
+                    continue
+                try:
+                    with lock:
+                        report = robot.on_status(st)
+                except Exception:  # a recording failure must not stop the robot
+                    log.exception("%s: recording task %s failed", st.robot, st.task_id)
+                    robot.run = None
+                    continue
+                if report is not None:
+                    verdict = "success" if report["success"] else f"failed ({report['failure']})"
+                    where = ", ".join(f"{k} {v}" for k, v in report["files"].items())
+                    log.info("%s task %s: %s: %s; %s", st.robot, st.task_id, verdict,
+                             report["reason"], where or "no files")  # fmt: skip
+            now = time.time_ns()
+            for rid, robot in robots.items():
+                if now < next_due[rid]:
+                    continue
+                next_due[rid] = now + period_ns
+                idle = robot.run is None or now - last_cmd[rid] > keepalive_ns
+                publish(rid, camera=idle)
+            if not busy:
+                stop.wait(0.001)
+    finally:
+        log.info("sim %s stopping", instance)
+        token.undeclare()
+        for robot in robots.values():
+            if robot.run is not None:
+                try:
+                    with lock:
+                        robot.finish(None)
+                except Exception:
+                    log.exception("%s: closing the recording failed", robot.robot)
+        for closable in (commands, tasks, statuses, masks, info, *responders):
+            closable.close()
+        for pub in (*cams.values(), *joints.values()):
+            pub.close()
+        session.close()
+    return 0
+
+
+def serve(args: argparse.Namespace) -> int:
+    """Entry point of ``promptservo sim``: logging, signals, run."""
+    from services.bus.runtime import install_signal_handlers
+
+    logging.basicConfig(
+        level=getattr(logging, str(args.log_level).upper(), logging.INFO),
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+    )
+    return run(args, install_signal_handlers())  # type: ignore[arg-type]
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m services.sim",
+        description="simulated robots on the bus (camera frames, joint states, commands)",
+    )
+    add_arguments(parser)
+    return serve(parser.parse_args(argv))

@@ -1,0 +1,231 @@
+"""The servo's per-robot task lifecycle (pure): gating, states, watchdog, grasp, cancel."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+
+from services.bus.messages import Constraints, JointState, TaskSpec
+from services.servo.controller import ControllerConfig
+from services.servo.runner import RunnerConfig, TaskRunner, controller_config_from
+
+NS = 1_000_000_000
+ROBOT = "arm-1"
+
+
+class Plant:
+    """A linear 'robot': error = A q - b, joints reach each command exactly."""
+
+    def __init__(self) -> None:
+        self.A = np.array([[120.0, 10.0, 0.0], [0.0, 90.0, 20.0], [5.0, 0.0, 60.0]])
+        self.q = np.zeros(3)
+        self.b = np.array([30.0, -20.0, 12.0])
+        self.frame = itertools.count()
+
+    def error(self) -> np.ndarray:
+        return self.A @ self.q - self.b
+
+
+def spec(task_id: str = "t1", grasp: bool = False, **kw: object) -> TaskSpec:
+    return TaskSpec(
+        robot=ROBOT, frame_id=0, task_id=task_id, prompt="the red apple", grasp=grasp,
+        created_ns=kw.pop("created_ns", 1), **kw,  # type: ignore[arg-type]
+    )  # fmt: skip
+
+
+def observe(
+    plant: Plant, now: int, *, found: bool = True, lowered: bool = False, grasped: str | None = None
+) -> tuple[JointState, Constraints]:
+    fid = next(plant.frame)
+    js = JointState(
+        robot=ROBOT, frame_id=fid, stamp_ns=now, q=plant.q.copy(), dq=np.zeros(3),
+        gripper_lowered=lowered, grasped=grasped,
+    )  # fmt: skip
+    e = plant.error() if found else np.zeros(0)
+    c = Constraints(
+        robot=ROBOT, frame_id=fid, source_frame_id=fid, source_stamp_ns=now, found=found,
+        error=e, task_id="t1", reason="" if found else "target lost: no pixels",
+    )  # fmt: skip
+    return js, c
+
+
+def drive(runner: TaskRunner, plant: Plant, t: int, steps: int = 200) -> tuple[int, list[str]]:
+    """Run the loop: each command is executed, then the next frame is observed."""
+    states = []
+    for _ in range(steps):
+        t += 10_000_000
+        js, c = observe(plant, t)
+        runner.on_joints(js, t)
+        out = runner.on_constraints(c, t + 1)
+        states += [s.state for s in out.statuses]
+        for cmd in out.commands:
+            if cmd.q_target.size and not cmd.hold:
+                plant.q = cmd.q_target.copy()
+        if runner.active is None or (states and states[-1] == "grasping"):
+            break
+    return t, states
+
+
+def test_task_goes_from_queued_through_probing_to_succeeded() -> None:
+    runner = TaskRunner(ROBOT, itertools.count().__next__)
+    plant = Plant()
+    first = runner.on_task(spec(), 10)
+    assert [s.state for s in first.statuses] == ["queued"]
+    _, states = drive(runner, plant, 10)
+    assert states[0] == "probing" and "servoing" in states and states[-1] == "succeeded"
+    final = runner.status("t1")
+    assert final is not None and final.terminal and final.finished_ns is not None
+    assert len(final.history) > 3 and final.history[-1, 1] <= 2.0
+
+
+def test_frames_older_than_the_last_command_are_not_used() -> None:
+    runner = TaskRunner(ROBOT, itertools.count().__next__)
+    plant = Plant()
+    runner.on_task(spec(created_ns=100), 100)
+    js, c = observe(plant, 50)  # captured before the task was created: the old episode
+    runner.on_joints(js, 60)
+    assert runner.on_constraints(c, 150).commands == []
+    js, c = observe(plant, 200)
+    runner.on_joints(js, 200)
+    out = runner.on_constraints(c, 300)
+    assert len(out.commands) == 1
+    # a frame stamped before that command (still in the pipeline) does not step again
+    js, c = observe(plant, 250)
+    runner.on_joints(js, 250)
+    assert runner.on_constraints(c, 400).commands == []
+    js, c = observe(plant, 500)
+    runner.on_joints(js, 500)
+    assert len(runner.on_constraints(c, 600).commands) == 1
+
+
+def test_duplicate_start_only_republishes_the_status() -> None:
+    runner = TaskRunner(ROBOT, itertools.count().__next__)
+    runner.on_task(spec(), 10)
+    again = runner.on_task(spec(), 20)
+    assert [s.state for s in again.statuses] == ["queued"] and not again.commands
+    other = runner.on_task(spec("t2"), 30)
+    assert other.statuses[0].state == "failed" and "busy with task t1" in other.statuses[0].reason
+    assert runner.active is not None and runner.active.task_id == "t1"
+
+
+def test_cancel_holds_the_arm_and_is_idempotent() -> None:
+    runner = TaskRunner(ROBOT, itertools.count().__next__)
+    plant = Plant()
+    runner.on_task(spec(), 10)
+    js, _ = observe(plant, 20)
+    runner.on_joints(js, 20)
+    out = runner.on_task(spec(action="cancel"), 30)
+    assert out.statuses[0].state == "cancelled" and out.commands[0].hold
+    assert runner.active is None
+    again = runner.on_task(spec(action="cancel"), 40)
+    assert again.statuses[0].state == "cancelled" and not again.commands
+    unknown = runner.on_task(spec("t9", action="cancel"), 50)
+    assert unknown.statuses[0].state == "cancelled"
+    assert "before the servo started" in unknown.statuses[0].reason
+    # a start that arrives after its cancel is not started
+    late = runner.on_task(spec("t9"), 60)
+    assert late.statuses[0].state == "cancelled" and runner.active is None
+
+
+def test_watchdog_holds_then_fails_when_constraints_stop() -> None:
+    cfg = RunnerConfig(stale_hold_s=0.5, stale_fail_s=2.0)
+    runner = TaskRunner(ROBOT, itertools.count().__next__, cfg)
+    plant = Plant()
+    runner.on_task(spec(), 0)
+    js, c = observe(plant, 10)
+    runner.on_joints(js, 10)
+    runner.on_constraints(c, 20)
+    assert runner.tick(int(0.3 * NS)).commands == []
+    held = runner.tick(int(0.6 * NS))
+    assert held.commands and held.commands[0].hold
+    assert "stale" in held.statuses[0].reason and held.statuses[0].state == "probing"
+    assert runner.tick(int(0.7 * NS)).commands == []  # one hold, not one per tick
+    failed = runner.tick(int(2.1 * NS))
+    assert failed.statuses[0].state == "failed"
+    assert "segmenter" in failed.statuses[0].reason and "composer" in failed.statuses[0].reason
+
+
+def test_lost_target_fails_with_the_reason() -> None:
+    runner = TaskRunner(
+        ROBOT, itertools.count().__next__, controller=ControllerConfig(max_missing=2)
+    )
+    plant = Plant()
+    runner.on_task(spec(), 0)
+    t = 10
+    last = None
+    for _ in range(4):
+        t += 10
+        js, c = observe(plant, t, found=False)
+        runner.on_joints(js, t)
+        out = runner.on_constraints(c, t + 1)
+        last = out.statuses[-1] if out.statuses else last
+    assert last is not None and last.state == "failed"
+    assert last.reason.startswith("target lost") and "no pixels" in last.reason
+
+
+def test_grasp_sequence_lower_close_raise() -> None:
+    cfg = RunnerConfig(gripper_timeout_s=1.0)
+    runner = TaskRunner(ROBOT, itertools.count().__next__, cfg)
+    plant = Plant()
+    runner.on_task(spec(grasp=True), 0)
+    t, states = drive(runner, plant, 10)
+    assert states[-1] == "grasping"
+    sent = t + 1
+
+    def joints(t: int, **kw: object) -> list[str]:
+        js, _ = observe(plant, t, **kw)  # type: ignore[arg-type]
+        out = runner.on_joints(js, t)
+        return [c.gripper for c in out.commands] + [s.state for s in out.statuses]
+
+    assert joints(sent - 1) == []  # measured before the command: ignored
+    assert joints(sent + 10, lowered=True) == ["close", "grasping"]
+    assert joints(sent + 20, lowered=True) == []  # closing: nothing held yet
+    assert joints(sent + 30, lowered=True, grasped="apple-3") == ["raise", "grasping"]
+    assert joints(sent + 40, lowered=False, grasped="apple-3") == ["succeeded"]
+    assert "apple-3" in (runner.status("t1").reason or "")  # type: ignore[union-attr]
+
+
+def test_grasp_step_times_out_with_a_reason() -> None:
+    cfg = RunnerConfig(gripper_timeout_s=1.0)
+    runner = TaskRunner(ROBOT, itertools.count().__next__, cfg)
+    plant = Plant()
+    runner.on_task(spec(grasp=True), 0)
+    t, _ = drive(runner, plant, 10)
+    js, _ = observe(plant, t + 100, lowered=True)
+    runner.on_joints(js, t + 100)  # lowered -> close
+    out = runner.tick(t + 100 + 2 * NS)
+    assert out.statuses[0].state == "failed" and "grasped nothing" in out.statuses[0].reason
+
+
+def test_task_options_tune_the_controller_and_bad_ones_fail_the_task() -> None:
+    cfg = controller_config_from({"max_steps": 7, "probe_angle_deg": 2}, ControllerConfig())
+    assert cfg.max_steps == 7 and cfg.probe_angle == pytest.approx(np.radians(2))
+    runner = TaskRunner(ROBOT, itertools.count().__next__)
+    out = runner.on_task(spec(options={"speed": 3}), 0)
+    assert out.statuses[0].state == "failed" and "unknown task option 'speed'" in (
+        out.statuses[0].reason
+    )
+    with pytest.raises(ValueError, match="integer"):
+        controller_config_from({"max_steps": 2.5}, ControllerConfig())
+
+
+def test_a_watchdog_hold_counts_as_the_last_command() -> None:
+    """A frame the robot publishes after executing the hold must not pass for the result of a
+    command sent before the hold was executed: the next step needs a frame after the hold."""
+    cfg = RunnerConfig(stale_hold_s=0.5, stale_fail_s=5.0)
+    runner = TaskRunner(ROBOT, itertools.count().__next__, cfg)
+    plant = Plant()
+    runner.on_task(spec(), 0)
+    js, c = observe(plant, 10)
+    runner.on_joints(js, 10)
+    assert runner.on_constraints(c, 20).commands  # step 1: the first probe
+    hold_at = int(0.6 * NS)
+    assert runner.tick(hold_at).commands[0].hold
+    js, c = observe(plant, hold_at - 1)  # executed the probe, captured before the hold
+    runner.on_joints(js, hold_at)
+    assert runner.on_constraints(c, hold_at + 1).commands == []
+    js, c = observe(plant, hold_at + 10)
+    runner.on_joints(js, hold_at + 10)
+    assert runner.on_constraints(c, hold_at + 11).commands
