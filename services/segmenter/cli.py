@@ -17,6 +17,24 @@ def _segment(args: argparse.Namespace) -> int:
     return run_segment_command(args)
 
 
+def _train(args: argparse.Namespace) -> int:
+    from services.segmenter.train.loop import run_train_command
+
+    return run_train_command(args)
+
+
+def _evaluate(args: argparse.Namespace) -> int:
+    from services.segmenter.evaluate import run_evaluate_command
+
+    return run_evaluate_command(args)
+
+
+DATA_HELP = (
+    "data spec: workspace:seed=S,n=N[,size=224][,split=train|test][,p_negative=0.2], "
+    "phrasecut:ROOT[,split=...], umd:ROOT[,split=...]"
+)
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "metrics",
@@ -56,3 +74,84 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--overlay", default=None, help="also write the image with the mask overlaid")
     p.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:1 ...")
     p.set_defaults(func=_segment)
+
+    _register_train(sub)
+    _register_evaluate(sub)
+
+
+def _register_train(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "train",
+        help="train a CLIPUNetr-family model (AdamW + cosine, hybrid loss; torchrun for DDP)",
+        description=(
+            "Train a segmentation model on a data spec with AdamW and cosine annealing from "
+            "--lr to --lr-min (the paper's CLIPSeg recipe), the hybrid loss, mixed precision on "
+            "CUDA, gradient accumulation, checkpoints and --resume. OUT ends as a checkpoint "
+            "folder (config.json + model.safetensors) with log.csv, curve.png and state/. "
+            "Multi-GPU / multi-node: torchrun --nproc_per_node G -m services train ..."
+        ),
+    )
+    p.add_argument("--model", required=True, help="clipunetr, clipseg, clipseg-sides, ...")
+    p.add_argument("--backbone", default="tabletop-tiny", help="backbone name or JSON file")
+    p.add_argument("--pretrained", default=None, help="local CLIP weights file (no download)")
+    p.add_argument("--finetune", action="store_true", help="train the backbone too")
+    p.add_argument("--data", required=True, help=DATA_HELP)
+    p.add_argument("--out", required=True, help="output folder (checkpoint, logs, state)")
+    p.add_argument("--val", default=None, help="validation data spec (test protocol)")
+    p.add_argument("--val-every", type=int, default=None, help="steps between validations")
+    p.add_argument("--val-limit", type=int, default=64, help="validation samples scored")
+    p.add_argument("--steps", type=int, default=1000, help="optimiser steps (default 1000)")
+    p.add_argument("--batch-size", type=int, default=16, help="micro-batch per process")
+    p.add_argument("--accum", type=int, default=1, help="micro-batches per optimiser step")
+    p.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (1e-3)")
+    p.add_argument("--lr-min", type=float, default=1e-4, help="final cosine rate (1e-4)")
+    p.add_argument("--warmup", type=int, default=0, help="linear warm-up steps (0)")
+    p.add_argument("--weight-decay", type=float, default=1e-4, help="AdamW weight decay")
+    p.add_argument("--loss", choices=("hybrid", "bce"), default="hybrid", help="loss (hybrid)")
+    p.add_argument("--input-size", type=int, default=None, help="native input size in pixels")
+    p.add_argument("--workers", type=int, default=0, help="DataLoader worker processes")
+    p.add_argument("--seed", type=int, default=0, help="seed of init, samples and prompts")
+    p.add_argument(
+        "--amp",
+        choices=("auto", "bf16", "fp16", "off"),
+        default="auto",
+        help="mixed precision (auto: bf16/fp16 on CUDA, off on CPU)",
+    )
+    p.add_argument("--resume", action="store_true", help="continue from OUT/state/latest.pt")
+    p.add_argument(
+        "--reschedule",
+        action="store_true",
+        help="with --resume: accept a new --steps; the cosine continues from the saved step "
+        "towards the new end",
+    )
+    p.add_argument("--device", default="auto", help="auto, cpu, cuda, cuda:1 ...")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads per process")
+    p.add_argument("--cache", default=None, help="folder keeping rendered workspace views")
+    p.add_argument("--log-every", type=int, default=10, help="steps between CSV rows")
+    p.add_argument("--save-every", type=int, default=500, help="steps between checkpoints")
+    p.add_argument("--no-augment", action="store_true", help="no flips / colour jitter")
+    p.set_defaults(func=_train)
+
+
+def _register_evaluate(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "evaluate",
+        help="the paper's test protocol: MAE, Sm, wF, maxF overall and per prompt kind",
+        description=(
+            "Score a checkpoint on a test set: each image/referent once with an object-oriented "
+            "and once with an affordance-enriched prompt; overall is the mean of the two kinds' "
+            "scores. workspace:split=test,seed=S,n=N renders a test split on the fly."
+        ),
+    )
+    p.add_argument("--checkpoint", default=None, help="checkpoint folder (default: shipped)")
+    p.add_argument("--data", required=True, help=DATA_HELP)
+    p.add_argument("--json", default=None, help="write overall/object/affordance results here")
+    p.add_argument("--figure", default=None, help="write a qualitative grid PNG here")
+    p.add_argument("--figure-rows", type=int, default=6, help="rows of the figure (6)")
+    p.add_argument("--batch-size", type=int, default=8, help="inference batch (8)")
+    p.add_argument("--limit", type=int, default=None, help="score only the first N samples")
+    p.add_argument("--seed", type=int, default=0, help="prompt seed of the test protocol")
+    p.add_argument("--cache", default=None, help="folder keeping rendered workspace views")
+    p.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:1 ...")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    p.set_defaults(func=_evaluate)

@@ -1,0 +1,219 @@
+"""``promptservo evaluate``: the paper's §IV protocol on a test set, per prompt kind and overall.
+
+Protocol (paper §IV-A): each test image/referent is predicted twice, once with an
+object-oriented prompt and once with an affordance-enriched one (the test datasets yield the
+two as consecutive samples sharing a ``source_id``). Each kind is scored over its own
+predictions with :class:`~services.segmenter.metrics.SODMetrics` (the PySODMetrics
+definitions), and **overall is the mean of the two kinds' scores**, metric by metric:
+``overall[m] = (object[m] + affordance[m]) / 2`` ("we take the average metric scores of the two
+predictions"). For the per-image metrics (MAE, Sm, wF, adaptive F/E) that equals the mean over
+all predictions when both kinds have the same count, as in the protocol; for the curve maxima
+(maxF, maxE) it is the mean of the two kinds' maxima, not the maximum of a pooled curve.
+``overall.n`` counts the predictions of both kinds. A dataset without affordance samples
+(PhraseCut) has overall = object. Predictions are scored at the dataset images' size: the
+model runs at its native size and its fused map is resized back bilinearly
+(:class:`~services.segmenter.inference.Segmenter`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from services.segmenter.metrics import RESULT_KEYS, SODMetrics, format_table
+
+SCORED_KINDS: tuple[str, ...] = ("object", "affordance")
+TABLE_KEYS: tuple[str, ...] = ("mae", "sm", "wfm", "maxf")
+
+
+@dataclass
+class Example:
+    """One prediction kept for the qualitative figure."""
+
+    image: np.ndarray
+    mask: np.ndarray
+    pred: np.ndarray
+    prompt: str
+    kind: str
+
+
+@dataclass
+class Evaluation:
+    """Per-kind and overall results (each a dict with the keys of ``promptservo metrics``)."""
+
+    results: dict[str, dict[str, float]]
+    examples: list[Example] = field(default_factory=list)
+    seconds: float = 0.0
+
+    def table(self) -> str:
+        rows = {k: self.results[k] for k in ("overall", *SCORED_KINDS) if k in self.results}
+        return format_table(rows)
+
+    def to_json(self) -> dict[str, Any]:
+        def clean(r: dict[str, float]) -> dict[str, Any]:
+            out: dict[str, Any] = {}
+            for k in RESULT_KEYS:
+                v = r.get(k)
+                out[k] = None if isinstance(v, float) and math.isnan(v) else v
+            return out
+
+        return {k: clean(v) for k, v in self.results.items()}
+
+
+def combine(per_kind: dict[str, dict[str, float]]) -> dict[str, float]:
+    """Overall = the metric-wise mean of the scored kinds' results (see the module docstring)."""
+    kinds = [k for k in SCORED_KINDS if k in per_kind]
+    if not kinds:
+        raise ValueError("nothing to combine: no object or affordance results")
+    out: dict[str, float] = {"n": sum(int(per_kind[k]["n"]) for k in kinds)}
+    for key in RESULT_KEYS:
+        if key != "n":
+            out[key] = float(np.mean([per_kind[k][key] for k in kinds]))
+    return out
+
+
+def evaluate_segmenter(
+    segmenter: Any,
+    samples: Sequence[Any],
+    *,
+    batch_size: int = 8,
+    limit: int | None = None,
+    keep_examples: int = 0,
+    progress: bool = True,
+) -> Evaluation:
+    """Score ``segmenter.predict`` on ``samples`` (``Sample`` s), per kind and overall.
+
+    ``limit`` scores only the first ``limit`` samples (pairs stay whole when it is even);
+    ``keep_examples`` keeps that many predictions, alternating kinds, for :func:`save_figure`.
+    Negative samples (if any) are not part of the paper's protocol and are skipped.
+    """
+    from tqdm import tqdm
+
+    n = len(samples) if limit is None else min(limit, len(samples))
+    if n == 0:
+        raise ValueError("the test set is empty")
+    meters: dict[str, SODMetrics] = {}
+    examples: list[Example] = []
+    start = time.perf_counter()
+    bar = tqdm(total=n, desc="evaluating", unit="sample", disable=not progress, leave=False)
+    with bar:
+        for lo in range(0, n, batch_size):
+            batch = [samples[i] for i in range(lo, min(n, lo + batch_size))]
+            batch = [s for s in batch if s.kind in SCORED_KINDS]
+            if batch:
+                preds = segmenter.predict([s.image for s in batch], [s.prompt for s in batch])
+                for s, p in zip(batch, preds, strict=True):
+                    meters.setdefault(s.kind, SODMetrics()).step(p, s.mask)
+                    if len(examples) < keep_examples:
+                        examples.append(Example(s.image, s.mask, p, s.prompt, s.kind))
+            bar.update(min(n, lo + batch_size) - lo)
+    if not meters:
+        raise ValueError("no object or affordance samples to score in the test set")
+    per_kind = {k: meters[k].results() for k in SCORED_KINDS if k in meters}
+    results = {"overall": combine(per_kind), **per_kind}
+    return Evaluation(results, examples, time.perf_counter() - start)
+
+
+def save_figure(examples: Sequence[Example], path: str | Path, title: str = "") -> Path:
+    """A qualitative grid: one row per example (image | ground truth | prediction), the prompt
+    and its kind as the row's caption."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    if not examples:
+        raise ValueError("no examples to draw")
+    rows = len(examples)
+    fig, axes = plt.subplots(rows, 3, figsize=(7.5, 2.6 * rows), squeeze=False)
+    for r, ex in enumerate(examples):
+        cells = (
+            (ex.image, "image"),
+            (ex.mask.astype(np.float32), "ground truth"),
+            (ex.pred, "prediction"),
+        )
+        for c, (img, name) in enumerate(cells):
+            ax = axes[r][c]
+            if img.ndim == 2:
+                ax.imshow(img, cmap="gray", vmin=0, vmax=1)
+            else:
+                ax.imshow(img)
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if r == 0:
+                ax.set_title(name, fontsize=9)
+        axes[r][0].set_ylabel(ex.kind, fontsize=8)
+        axes[r][1].set_xlabel(f'"{ex.prompt}"', fontsize=8)
+    if title:
+        fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path
+
+
+def run_evaluate_command(args: argparse.Namespace) -> int:
+    """The handler of ``promptservo evaluate``."""
+    import torch
+
+    from services.cli import CliError
+    from services.segmenter.checkpoint import CheckpointError
+    from services.segmenter.data.spec import SpecError, open_dataset
+    from services.segmenter.inference import Segmenter, default_model_dir
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    checkpoint = Path(args.checkpoint) if args.checkpoint else default_model_dir()
+    try:
+        segmenter = Segmenter.load(checkpoint, device=args.device, batch_size=args.batch_size)
+    except CheckpointError as exc:
+        raise CliError(str(exc)) from exc
+    try:
+        samples = open_dataset(args.data, train=False, seed=args.seed, cache=args.cache)
+    except (SpecError, FileNotFoundError, ValueError) as exc:
+        raise CliError(str(exc)) from exc
+    prerender = getattr(samples, "prerender", None)
+    if prerender is not None:
+        prerender()
+    ev = evaluate_segmenter(
+        segmenter,
+        samples,
+        batch_size=args.batch_size,
+        limit=args.limit,
+        keep_examples=args.figure_rows if args.figure else 0,
+    )
+    h, w = segmenter.size
+    print(f"checkpoint {checkpoint} ({segmenter.config.model}, native {h}x{w}) on {args.data}")
+    print(ev.table())
+    print(
+        f"overall = mean of the object and affordance scores; {ev.results['overall']['n']} "
+        f"predictions in {ev.seconds:.1f} s"
+    )
+    if any(isinstance(v, float) and math.isnan(v) for r in ev.results.values() for v in r.values()):
+        print(
+            "note: nan = some ground truth makes the reference metric undefined (e.g. a mask "
+            "whose centroid lies on the image border leaves an empty S-measure quadrant, as in "
+            "PySODMetrics); render the test split larger (size=) to avoid such masks"
+        )
+    if args.json:
+        out = Path(args.json)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        payload = {**ev.to_json(), "checkpoint": str(checkpoint), "data": args.data}
+        out.write_text(json.dumps(payload, indent=2) + "\n", encoding="utf-8")
+        print(f"wrote {out}")
+    if args.figure:
+        save_figure(ev.examples, args.figure, title=f"{checkpoint.name} on {args.data}")
+        print(f"wrote {args.figure}")
+    sys.stdout.flush()
+    return 0
