@@ -9,7 +9,15 @@ import torch
 import torch.nn.functional as F
 
 from services.segmenter import HybridLoss, build_model
-from services.segmenter.loss import SSIM_C1, SSIM_C2, gaussian_window, soft_iou_loss, ssim
+from services.segmenter.loss import (
+    SSIM_C1,
+    SSIM_C2,
+    band_matrix,
+    gaussian_window,
+    soft_iou_loss,
+    ssim,
+    ssim_separable,
+)
 
 
 def disc_mask(b: int = 2, h: int = 48, w: int = 64) -> torch.Tensor:
@@ -142,3 +150,21 @@ def test_trains_a_model_end_to_end_under_bf16_autocast() -> None:
     assert torch.isfinite(total)
     grads = [p.grad for p in model.decoder_parameters()]
     assert all(g is not None and torch.isfinite(g).all() for g in grads)
+
+
+def test_separable_ssim_equals_the_depthwise_convolution_and_its_gradient() -> None:
+    """HybridLoss blurs with banded matmuls; they must equal the 11x11 convolution."""
+    torch.manual_seed(0)
+    pred = torch.rand(3, 1, 40, 28, requires_grad=True)
+    target = (torch.rand(3, 1, 40, 28) > 0.6).float()
+    window = gaussian_window(11, 1.5)
+    kernel = window[0, 0].double().sum(dim=1)
+    bands = band_matrix(40, kernel).float(), band_matrix(28, kernel).float()
+    ref = ssim(pred, target, window)
+    fast = ssim_separable(pred, target, *bands)
+    assert fast.item() == pytest.approx(ref.item(), rel=1e-5)
+    (g_ref,) = torch.autograd.grad(ref, pred)
+    (g_fast,) = torch.autograd.grad(fast, pred)
+    torch.testing.assert_close(g_fast, g_ref, rtol=1e-4, atol=1e-8)
+    m = band_matrix(5, torch.tensor([1.0, 2.0, 3.0]))
+    assert m[0].tolist() == [2.0, 3.0, 0.0, 0.0, 0.0] and m[2].tolist() == [0.0, 1.0, 2.0, 3.0, 0.0]

@@ -20,7 +20,6 @@ from services.segmenter.loss import HybridLoss
 from services.segmenter.train import TrainConfig
 from services.segmenter.train.curves import COLUMNS, read_log
 from services.segmenter.train.loop import Tokenizer, accumulate_gradients, train
-from services.segmenter.train.losses import FastHybridLoss, band_matrix
 from services.segmenter.train.sampling import StepBatchSampler
 from services.segmenter.train.schedule import cosine_lr
 
@@ -74,23 +73,6 @@ def test_cosine_schedule_runs_from_lr_to_lr_min() -> None:
     assert warm[:4] == pytest.approx([2.5e-4, 5e-4, 7.5e-4, 1e-3]) and warm[4] == pytest.approx(
         1e-3
     )
-
-
-def test_fast_hybrid_loss_equals_hybrid_loss_and_its_gradient() -> None:
-    torch.manual_seed(0)
-    logits = [torch.randn(3, 1, 40, 28, requires_grad=True) for _ in range(3)]
-    target = (torch.rand(3, 1, 40, 28) > 0.6).float()
-    ref, ref_parts = HybridLoss()(logits, target)
-    fast, fast_parts = FastHybridLoss()(logits, target)
-    assert fast.item() == pytest.approx(ref.item(), rel=1e-5)
-    for k in ref_parts:
-        assert fast_parts[k].item() == pytest.approx(ref_parts[k].item(), rel=1e-5, abs=1e-6)
-    g_ref = torch.autograd.grad(ref, logits)
-    g_fast = torch.autograd.grad(fast, logits)
-    for a, b in zip(g_ref, g_fast, strict=True):
-        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-8)
-    m = band_matrix(5, torch.tensor([1.0, 2.0, 3.0]))
-    assert m[0].tolist() == [2.0, 3.0, 0.0, 0.0, 0.0] and m[2].tolist() == [0.0, 1.0, 2.0, 3.0, 0.0]
 
 
 def test_batches_are_deterministic_sharded_and_resumable() -> None:
@@ -182,7 +164,7 @@ def test_accumulation_gives_the_gradient_of_the_big_batch() -> None:
         square_samples(4), size=32, mean=mcfg.mean, std=mcfg.std, tokenizer=Tokenizer(16)
     )
     items = [ds[i] for i in range(4)]
-    criterion = FastHybridLoss()
+    criterion = HybridLoss()
 
     def grads(micro: list) -> list[torch.Tensor]:
         model.zero_grad()

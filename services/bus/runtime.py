@@ -406,20 +406,21 @@ def live_instances(session: zenoh.Session, service: str, timeout: float = 1.0) -
 
     In a session that also holds a liveliness subscriber (e.g. a :class:`LivelinessWatcher`),
     eclipse-zenoh 1.10 sometimes finalises such a query at once with no replies (measured here:
-    about 1 in 10). An empty answer that came back that fast is therefore asked again, twice,
-    20 ms apart: a service that truly has no instances costs about 50 ms more to report.
+    about 1 in 10; on a loaded machine "at once" can take well over 10 ms). An empty answer is
+    therefore asked again, up to four more times, 20 ms apart: a service that truly has no
+    instances costs about 100 ms more to report.
     A watcher is the better tool where the set is needed continuously.
     """
     found: set[str] = set()
-    for attempt in range(3):
-        t0 = time.monotonic()
+    attempts = 5
+    for attempt in range(attempts):
         for reply in session.liveliness().get(keys.alive_pattern(service), timeout=timeout):
             if reply.ok is not None:
                 try:
                     found.add(keys.parse_alive_key(reply.ok.key_expr)[1])
                 except ValueError:
                     log.warning("ignoring malformed liveliness key %s", reply.ok.key_expr)
-        if found or time.monotonic() - t0 > 0.01 or attempt == 2:
+        if found or attempt == attempts - 1:
             break
         time.sleep(0.02)
     return sorted(found)

@@ -5,6 +5,10 @@ Departures from BASNet, on purpose:
 - It takes *logits*: BCE is ``binary_cross_entropy_with_logits`` (the same value as BCE on
   ``sigmoid(logits)``, but finite for saturated logits) and SSIM/IoU use ``sigmoid(logits)``.
 - Everything is computed in float32 with autocast disabled, so bf16/fp16 training is stable.
+- SSIM's Gaussian blur runs as two banded (Toeplitz) matrix products, ``G_h @ x @ G_w^T``:
+  the window is separable and zero padding is linear, so the values equal the depthwise 11x11
+  convolution of :func:`ssim` up to float rounding, while the backward pass on CPU is several
+  times faster (the convolution's backward took about 3/4 of a CLIPUNetr training step).
 - IoU is smoothed, ``1 - (I + s) / (U + s)`` with ``s = iou_smooth`` (1 pixel by default), so
   an empty mask (common with negative prompts) scores 0 for an empty prediction instead of
   0/0, and the loss stays finite.
@@ -50,6 +54,29 @@ def ssim(pred: torch.Tensor, target: torch.Tensor, window: torch.Tensor) -> torc
     return (num / den).mean()
 
 
+def band_matrix(n: int, kernel: torch.Tensor) -> torch.Tensor:
+    """(n, n) matrix M with ``(M @ x)[i] = sum_k kernel[k] x[i + k - r]`` (zero padding)."""
+    r = kernel.numel() // 2
+    i = torch.arange(n)
+    offset = i[None, :] - i[:, None] + r
+    inside = (offset >= 0) & (offset < kernel.numel())
+    m = torch.zeros(n, n, dtype=kernel.dtype)
+    m[inside] = kernel[offset[inside]]
+    return m
+
+
+def ssim_separable(
+    pred: torch.Tensor, target: torch.Tensor, band_h: torch.Tensor, band_w: torch.Tensor
+) -> torch.Tensor:
+    """:func:`ssim` with the blur as ``band_h @ x @ band_w^T`` (see :func:`band_matrix`)."""
+    x = torch.stack([pred, target, pred * pred, target * target, pred * target])
+    mu_p, mu_t, e_pp, e_tt, e_pt = band_h @ x @ band_w.T
+    mu_pp, mu_tt, mu_pt = mu_p * mu_p, mu_t * mu_t, mu_p * mu_t
+    num = (2 * mu_pt + SSIM_C1) * (2 * (e_pt - mu_pt) + SSIM_C2)
+    den = (mu_pp + mu_tt + SSIM_C1) * ((e_pp - mu_pp) + (e_tt - mu_tt) + SSIM_C2)
+    return (num / den).mean()
+
+
 def soft_iou_loss(pred: torch.Tensor, target: torch.Tensor, smooth: float = 1.0) -> torch.Tensor:
     """Per-image ``1 - (I + s) / (U + s)`` on probabilities, averaged over the batch."""
     dims = tuple(range(1, pred.ndim))
@@ -83,6 +110,17 @@ class HybridLoss(nn.Module):
         self.weights = tuple(float(w) for w in weights) if weights is not None else None
         self.iou_smooth = float(iou_smooth)
         self.register_buffer("window", gaussian_window(window_size, sigma), persistent=False)
+        # The window is an outer product g g^T with g summing to 1: its row sums are g.
+        self._kernel1d = self.window[0, 0].double().sum(dim=1)
+        self._bands: dict[tuple[int, str], torch.Tensor] = {}
+
+    def _band(self, n: int, device: torch.device) -> torch.Tensor:
+        key = (n, str(device))
+        m = self._bands.get(key)
+        if m is None:
+            m = band_matrix(n, self._kernel1d).float().to(device)
+            self._bands[key] = m
+        return m
 
     def forward(
         self, logits: torch.Tensor | Sequence[torch.Tensor], target: torch.Tensor
@@ -110,7 +148,9 @@ class HybridLoss(nn.Module):
                 terms = {"bce": F.binary_cross_entropy_with_logits(x, t)}
                 if self.mode == "hybrid":
                     p = torch.sigmoid(x)
-                    terms["ssim"] = 1 - ssim(p, t, self.window)
+                    h, w_ = p.shape[-2:]
+                    bands = self._band(h, p.device), self._band(w_, p.device)
+                    terms["ssim"] = 1 - ssim_separable(p, t, *bands)
                     terms["iou"] = soft_iou_loss(p, t, self.iou_smooth)
                 term = sum(terms.values())
                 total = total + w * term

@@ -189,9 +189,9 @@ def train(
     (tests, notebooks); ``cfg.data`` is still recorded in the checkpoint.
     """
     from services.segmenter.data.torch_dataset import Augment, SegmentationDataset, collate
+    from services.segmenter.loss import HybridLoss
     from services.segmenter.model import build_model
     from services.segmenter.train.export import save_model_folder
-    from services.segmenter.train.losses import FastHybridLoss
     from services.segmenter.train.schedule import cosine_lr, make_optimizer, make_scheduler
 
     if cfg.threads:
@@ -230,7 +230,7 @@ def train(
         augment=Augment() if cfg.augment else None,
         seed=cfg.seed,
     )
-    criterion = FastHybridLoss(mode=cfg.loss).to(device)
+    criterion = HybridLoss(mode=cfg.loss).to(device)
     optimizer = make_optimizer(model.parameters(), cfg.lr, cfg.weight_decay)
     scheduler = make_scheduler(optimizer, cfg.steps, cfg.lr, cfg.lr_min, cfg.warmup)
     scaler = torch.amp.GradScaler(device.type, enabled=dtype == torch.float16)
