@@ -26,6 +26,7 @@ from typing import Any, Final, Generic, TypeVar
 
 import zenoh
 
+from services import __version__
 from services.bus import keys
 from services.bus.messages import (
     ContractError,
@@ -632,6 +633,18 @@ def request(
     raise BusRequestError(
         f"no reply from {key} within {timeout:g} s: is the service behind it alive? "
         "(check its liveliness under promptservo/alive/)"
+    )
+
+
+def local_service_info(service: str, instance: str, **fields: Any) -> ServiceInfo:
+    """This process's :class:`ServiceInfo` (version, pid, host filled in) plus ``fields``."""
+    return ServiceInfo(
+        service=service,
+        instance=instance,
+        version=__version__,
+        pid=os.getpid(),
+        host=socket.gethostname(),
+        **fields,
     )
 
 

@@ -16,8 +16,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import os
-import socket
 import threading
 import time
 from collections.abc import Sequence
@@ -25,9 +23,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from services import __version__
 from services.bus import keys
-from services.bus.messages import Constraints, FrameCounter, MaskFrame, ServiceInfo, TaskSpec
+from services.bus.messages import Constraints, FrameCounter, MaskFrame, TaskSpec
 from services.bus.runtime import (
     FifoSubscriber,
     LatestSubscriber,
@@ -37,6 +34,7 @@ from services.bus.runtime import (
     declare_publisher,
     default_instance_id,
     install_signal_handlers,
+    local_service_info,
     serve_info,
 )
 from services.bus.session import BusSettings, add_bus_arguments, open_session
@@ -189,12 +187,9 @@ def run(args: argparse.Namespace, stop: ShutdownFlag | threading.Event) -> int:
     masks = LatestSubscriber(session, keys.all_robots_key("mask"), MaskFrame, capacity=64)
     info = serve_info(
         session,
-        ServiceInfo(
-            service=SERVICE,
-            instance=instance,
-            version=__version__,
-            pid=os.getpid(),
-            host=socket.gethostname(),
+        local_service_info(
+            SERVICE,
+            instance,
         ),
     )
     token = declare_liveliness(session, SERVICE, instance)

@@ -25,7 +25,6 @@ from __future__ import annotations
 import argparse
 import logging
 import os
-import socket
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -33,7 +32,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from services import __version__
 from services.bus import keys
 from services.bus.messages import (
     CameraFrame,
@@ -56,6 +54,7 @@ from services.bus.runtime import (
     declare_publisher,
     default_instance_id,
     install_signal_handlers,
+    local_service_info,
     query_info,
     rendezvous_owner,
     request,
@@ -248,12 +247,9 @@ def run(args: argparse.Namespace, stop: ShutdownFlag | threading.Event) -> int:
     started = time.time_ns()
 
     def describe(_: object) -> ServiceInfo:
-        return ServiceInfo(
-            service=SERVICE,
-            instance=instance,
-            version=__version__,
-            pid=os.getpid(),
-            host=socket.gethostname(),
+        return local_service_info(
+            SERVICE,
+            instance,
             started_ns=started,
             robots=tuple(owned),
             details={

@@ -19,19 +19,15 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import logging
-import os
-import socket
 import threading
 import time
 from collections.abc import Sequence
 
-from services import __version__
 from services.bus import keys
 from services.bus.messages import (
     Constraints,
     FrameCounter,
     JointState,
-    ServiceInfo,
     TaskSpec,
 )
 from services.bus.runtime import (
@@ -42,6 +38,7 @@ from services.bus.runtime import (
     declare_publisher,
     default_instance_id,
     install_signal_handlers,
+    local_service_info,
     query_info,
     serve_info,
 )
@@ -182,12 +179,9 @@ def run(args: argparse.Namespace, stop: ShutdownFlag | threading.Event) -> int:
     )
     info = serve_info(
         session,
-        ServiceInfo(
-            service=SERVICE,
-            instance=instance,
-            version=__version__,
-            pid=os.getpid(),
-            host=socket.gethostname(),
+        local_service_info(
+            SERVICE,
+            instance,
         ),
     )
     token = declare_liveliness(session, SERVICE, instance)

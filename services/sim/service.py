@@ -22,14 +22,11 @@ from __future__ import annotations
 
 import argparse
 import logging
-import os
-import socket
 import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from services import __version__
 from services.bus import keys
 from services.bus.messages import (
     TERMINAL_STATES,
@@ -38,7 +35,6 @@ from services.bus.messages import (
     MaskFrame,
     SegmentReply,
     SegmentRequest,
-    ServiceInfo,
     TaskSpec,
     TaskStatus,
 )
@@ -114,6 +110,7 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
         declare_liveliness,
         declare_publisher,
         default_instance_id,
+        local_service_info,
         serve_info,
     )
     from services.bus.session import open_session
@@ -178,12 +175,9 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
     ]
     info = serve_info(
         session,
-        ServiceInfo(
-            service=SERVICE,
-            instance=instance,
-            version=__version__,
-            pid=os.getpid(),
-            host=socket.gethostname(),
+        local_service_info(
+            SERVICE,
+            instance,
             robots=tuple(robots),
             details={
                 "scene": args.scene,
