@@ -213,7 +213,7 @@ def test_converges_on_random_linear_plants(seed: int, m: int) -> None:
 
 def test_target_lost_after_consecutive_missing_frames() -> None:
     A = well_conditioned(5)
-    ctrl = UIBVSController(ControllerConfig(max_missing=3))
+    ctrl = UIBVSController(ControllerConfig(max_missing=3, recover_lost=False))
     q = np.zeros(3)
     for _ in range(8):  # probe, then servo a little
         q = ctrl.step(A @ (q - 0.4), q).q_cmd
@@ -231,6 +231,36 @@ def test_target_lost_after_consecutive_missing_frames() -> None:
     assert ctrl.step(A @ (q - 0.4), q).state is S.TARGET_LOST  # terminal until reset
     ctrl.reset()
     assert ctrl.state is S.PROBING
+
+
+def test_a_target_lost_while_servoing_is_sought_where_it_was_seen_then_reprobed() -> None:
+    """The Broyden failure in the sim: a wrong J walks the target out of view. The controller
+    steps back towards the last pose that saw it (best error), then re-probes J there."""
+    A = well_conditioned(5)
+    cfg = ControllerConfig(max_missing=3, recovery_frames=4, max_step=0.05)
+    ctrl = UIBVSController(cfg)
+    q = np.zeros(3)
+    for _ in range(10):
+        q = ctrl.step(A @ (q - 0.4), q).q_cmd
+    assert ctrl.state is S.SERVOING
+    good = ctrl._q_good.copy()  # type: ignore[union-attr]
+    far = good + np.array([0.3, -0.2, 0.1])  # the arm overshot; the target is out of view
+    cmd = ctrl.step(None, far)
+    assert cmd.state is S.SERVOING and "returning to the last pose" in cmd.reason
+    assert np.max(np.abs(cmd.dq)) == pytest.approx(0.05)  # one bounded step ...
+    assert np.dot(cmd.dq, good - far) > 0  # ... towards the good pose
+    seen = ctrl.step(A @ (cmd.q_cmd - 0.4), cmd.q_cmd)  # back in view: re-probe J there
+    assert seen.state is S.PROBING and "left the view" in seen.reason
+    assert seen.diagnostics.reprobes == 1
+
+    # Never seen again: target_lost after max_missing + recovery_frames frames.
+    ctrl = UIBVSController(cfg)
+    q = np.zeros(3)
+    for _ in range(10):
+        q = ctrl.step(A @ (q - 0.4), q).q_cmd
+    states = [ctrl.step(None, far).state for _ in range(7)]
+    assert states[:6] == [S.SERVOING] * 6 and states[6] is S.TARGET_LOST
+    assert "stepping back" in ctrl.reason
 
 
 def test_missing_frame_during_probing_holds_the_probe() -> None:

@@ -229,3 +229,40 @@ def test_a_watchdog_hold_counts_as_the_last_command() -> None:
     js, c = observe(plant, hold_at + 10)
     runner.on_joints(js, hold_at + 10)
     assert runner.on_constraints(c, hold_at + 11).commands
+
+
+def test_the_robots_grasp_verdict_decides_the_outcome() -> None:
+    """A robot that judges grasps (the sim knows the target) overrides "something is held"."""
+
+    def grasping_runner() -> tuple[TaskRunner, Plant, int]:
+        runner = TaskRunner(ROBOT, itertools.count().__next__, RunnerConfig(gripper_timeout_s=1.0))
+        plant = Plant()
+        runner.on_task(spec(grasp=True), 0)
+        t, states = drive(runner, plant, 10)
+        assert states[-1] == "grasping"
+        return runner, plant, t + 1
+
+    def joints(runner: TaskRunner, plant: Plant, t: int, **kw: object) -> list[str]:
+        js, _ = observe(plant, t)
+        js = JointState(**{**{f: getattr(js, f) for f in ("robot", "frame_id", "stamp_ns", "q")},
+                           **kw})  # type: ignore[arg-type]  # fmt: skip
+        out = runner.on_joints(js, t)
+        return [c.gripper for c in out.commands] + [s.state for s in out.statuses]
+
+    # Wrong object: the fingers hold something, the robot says it is not the target.
+    runner, plant, sent = grasping_runner()
+    assert joints(runner, plant, sent + 10, gripper_lowered=True) == ["close", "grasping"]
+    got = joints(runner, plant, sent + 20, gripper_lowered=True, grasped="mug-1", task_id="t1",
+                 verdict="failed", verdict_reason="wrong_object: closed on mug-1, not apple-3")  # fmt: skip
+    assert got == ["none", "failed"]  # a hold, then the failure
+    assert "wrong_object" in (runner.status("t1").reason or "")  # type: ignore[union-attr]
+
+    # A verdict about another task is ignored; the success verdict ends the task.
+    runner, plant, sent = grasping_runner()
+    assert joints(runner, plant, sent + 10, gripper_lowered=True, task_id="old",
+                  verdict="failed", verdict_reason="x") == ["close", "grasping"]  # fmt: skip
+    assert joints(runner, plant, sent + 20, gripper_lowered=True, grasped="apple-3",
+                  task_id="t1") == ["raise", "grasping"]  # fmt: skip
+    assert joints(runner, plant, sent + 30, grasped="apple-3", task_id="t1",
+                  verdict="succeeded", verdict_reason="carried apple-3 10 cm") == ["succeeded"]  # fmt: skip
+    assert "carried apple-3" in (runner.status("t1").reason or "")  # type: ignore[union-attr]

@@ -80,6 +80,9 @@ small on probability maps; higher levels cost several times more for a few perce
 ImageEncoding = Literal["raw", "png"]
 IMAGE_ENCODINGS: Final = ("raw", "png")
 GripperAction = Literal["none", "open", "close", "lower", "raise"]
+
+GraspVerdict = Literal["succeeded", "failed"]
+"""A robot's own judgement of a grasp (only a robot that knows the target can give one)."""
 GRIPPER_ACTIONS: Final = ("none", "open", "close", "lower", "raise")
 TaskAction = Literal["start", "cancel"]
 TASK_ACTIONS: Final = ("start", "cancel")
@@ -426,10 +429,16 @@ class CameraFrame(Message):
 
 @_message
 class JointState(Message):
-    """Measured arm state: joint angles (rad), rates, end-effector pose, gripper."""
+    """Measured arm state: joint angles (rad), rates, end-effector pose, gripper.
+
+    Version 2 adds the robot's grasp verdict. The servo cannot tell which object its fingers
+    closed on; a robot that can (the simulator knows the target and judges the grasp, carry
+    and slip) says so here, and the servo ends the task with that verdict instead of assuming
+    success. Robots that cannot judge leave ``verdict`` as None.
+    """
 
     TYPE: ClassVar[str] = "joints"
-    VERSION: ClassVar[int] = 1
+    VERSION: ClassVar[int] = 2
     ARRAYS: ClassVar[Mapping[str, ArraySpec]] = {
         "q": ArraySpec(_F8),
         "dq": ArraySpec(_F8, optional=True),
@@ -445,6 +454,11 @@ class JointState(Message):
     gripper_lowered: bool = False
     grasped: str | None = None
     """Id of the object held, None when nothing is held."""
+    task_id: str | None = None
+    """The task the robot is carrying out (the one ``verdict`` is about)."""
+    verdict: GraspVerdict | None = None
+    """The robot's judgement of that task's grasp once it has one, else None."""
+    verdict_reason: str = ""
 
     def _validate(self) -> None:
         if self.dq is not None and self.dq.shape != self.q.shape:
@@ -452,6 +466,14 @@ class JointState(Message):
         self._set("gripper_opening", _real(self.gripper_opening, "gripper_opening", optional=True))
         self._set("gripper_lowered", _bool(self.gripper_lowered, "gripper_lowered"))
         self._set("grasped", _str(self.grasped, "grasped", optional=True))
+        self._set("task_id", _str(self.task_id, "JointState.task_id", optional=True))
+        self._set("verdict_reason", _str(self.verdict_reason, "JointState.verdict_reason"))
+        if self.verdict not in (None, "succeeded", "failed"):
+            raise ContractError(
+                f"JointState.verdict must be 'succeeded', 'failed' or null, got {self.verdict!r}"
+            )
+        if self.verdict is not None and self.task_id is None:
+            raise ContractError("JointState.verdict needs the task_id it judges")
 
 
 @_message

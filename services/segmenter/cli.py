@@ -130,6 +130,30 @@ def _register_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--log-every", type=int, default=10, help="steps between CSV rows")
     p.add_argument("--save-every", type=int, default=500, help="steps between checkpoints")
     p.add_argument("--no-augment", action="store_true", help="no flips / colour jitter")
+    p.add_argument(
+        "--model-arg",
+        action="append",
+        metavar="KEY=VALUE",
+        help="decoder option (JSON value), repeatable, e.g. film=all or widths=[8,16,32,64]",
+    )
+    p.add_argument(
+        "--init",
+        default=None,
+        metavar="DIR",
+        help="warm-start from a checkpoint folder's weights (new modules keep their init)",
+    )
+    p.add_argument(
+        "--text-warmup",
+        type=int,
+        default=0,
+        metavar="STEPS",
+        help="first teach the text tower to tell referents apart (kind/colour/part heads on "
+        "world prompts; no images); the stand-in for CLIP pretraining (0: off)",
+    )
+    p.add_argument("--text-warmup-lr", type=float, default=1e-3, help="its peak rate (1e-3)")
+    p.add_argument(
+        "--freeze-text", action="store_true", help="hold the text tower fixed while training"
+    )
     p.set_defaults(func=_train)
 
 

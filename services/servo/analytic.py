@@ -54,6 +54,7 @@ class AnalyticController(_ServoCore):
             )
         if not np.all(np.isfinite(J)):
             raise ValueError("jacobian(q) returned non-finite values")
+        self._take_reacquired()  # back from a recovery: only the servo history restarts
         if self._J_prev is not None:
             jumped = self._jump(self._J_prev, e, qa)
             if jumped is not None:

@@ -116,6 +116,12 @@ class ControllerConfig:
       ``divergence_factor`` 3.0: ``|e|`` above that many times the best since (re)probing (and
       above tolerance) is divergence. ``stall_steps`` 30 / ``stall_improvement`` 0.01: no 1 %
       improvement in that many servo steps is a stall. ``max_steps`` 300 calls in total.
+    Recovery
+      ``recover_lost`` True: when the target leaves the view while servoing (a Broyden J that
+      is wrong near the image border or a joint limit walks it out), step back towards the
+      last pose that saw it with the best error, allowing ``recovery_frames`` 15 more missing
+      frames, and re-probe J there once it is seen again (if re-probes are left).
+      ``max_recoveries`` 2 such returns per run.
     """
 
     gain: float = 0.5
@@ -140,6 +146,9 @@ class ControllerConfig:
     stall_steps: int = 30
     stall_improvement: float = 0.01
     max_steps: int = 300
+    recover_lost: bool = True
+    max_recoveries: int = 2
+    recovery_frames: int = 15
 
     def __post_init__(self) -> None:
         positive = {
@@ -166,6 +175,11 @@ class ControllerConfig:
         for name in ("converge_steps", "max_missing", "stall_steps", "max_steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.max_recoveries < 0 or self.recovery_frames < 0:
+            raise ValueError(
+                f"max_recoveries and recovery_frames must be >= 0, got {self.max_recoveries} "
+                f"and {self.recovery_frames}"
+            )
         if self.max_reprobes < 0:
             raise ValueError(f"max_reprobes must be >= 0, got {self.max_reprobes}")
         if self.jump_threshold is not None and not self.jump_threshold > 0.0:
@@ -260,6 +274,10 @@ class _ServoCore:
         self._m: int | None = None
         self._last_cmd: np.ndarray | None = None
         self._last_cond: float | None = None
+        self._q_good: np.ndarray | None = None  # a pose that saw the target (the best error)
+        self._recovering = False
+        self._reacquired = False
+        self._recoveries = 0
         self._restart_servo()
 
     def _restart_servo(self) -> None:
@@ -373,23 +391,36 @@ class _ServoCore:
         if e is None:
             self._missing += 1
             self._within = 0
-            if self._missing >= self.config.max_missing:
+            recovering = self._recovering or self._start_recovery()
+            limit = self.config.max_missing + (self.config.recovery_frames if recovering else 0)
+            if self._missing >= limit:
+                after = " (after stepping back towards the last pose that saw it)"
                 return (
                     e,
                     qa,
                     self._finish(
                         ControllerState.TARGET_LOST,
-                        f"target not found in {self._missing} consecutive frames",
+                        f"target not found in {self._missing} consecutive frames"
+                        + (after if recovering else ""),
                         qa,
                         None,
                     ),
                 )
+            if recovering:
+                assert self._q_good is not None
+                self._reason = (
+                    f"target left the view ({self._missing} frames); returning to the last "
+                    f"pose that saw it (recovery {self._recoveries}/{self.config.max_recoveries})"
+                )
+                return e, qa, self._command(self._toward(self._q_good, qa), qa)
             # keep a probe motion going (it is small and known); stop a servo motion
             hold = self._last_cmd if self._state is ControllerState.PROBING else None
             hold = qa if hold is None else hold
             self._reason = f"target missing ({self._missing}/{self.config.max_missing}); holding"
             return e, qa, self._command(hold, qa)
         self._missing = 0
+        if self._recovering:
+            self._recovering, self._reacquired = False, True
         if self._steps > self.config.max_steps:
             return (
                 e,
@@ -402,6 +433,36 @@ class _ServoCore:
                 ),
             )
         return e, qa, None
+
+    def _start_recovery(self) -> bool:
+        """Begin a return to the last good pose if the target was lost while servoing."""
+        cfg = self.config
+        if not (
+            cfg.recover_lost
+            and self._state is ControllerState.SERVOING
+            and self._q_good is not None
+            and self._recoveries < cfg.max_recoveries
+        ):
+            return False
+        self._recoveries += 1
+        self._recovering = True
+        return True
+
+    def _toward(self, goal: np.ndarray, q: np.ndarray) -> np.ndarray:
+        """One step of at most ``max_step`` per joint from ``q`` towards ``goal``."""
+        step = goal - q
+        peak = float(np.max(np.abs(step))) if step.size else 0.0
+        if peak > self.config.max_step:
+            step = step * (self.config.max_step / peak)
+        lo, hi = self._limits()
+        return np.clip(q + step, lo, hi)
+
+    def _take_reacquired(self) -> bool:
+        """True once after the target came back from a recovery."""
+        was, self._reacquired = self._reacquired, False
+        if was:
+            self._restart_servo()  # the history spans the loss; its secants mean nothing
+        return was
 
     def _jump(self, J_prev: np.ndarray, e: np.ndarray, q: np.ndarray) -> Command | None:
         """target_lost when the error change is far from what the last motion predicts."""
@@ -471,6 +532,8 @@ class _ServoCore:
                 e,
                 q,
             )
+        if e_norm <= self._best:
+            self._q_good = q.copy()
         self._best = min(self._best, e_norm)
         if e_norm < (1.0 - cfg.stall_improvement) * self._stall_ref or e_norm <= cfg.tolerance:
             self._stall_ref = e_norm
@@ -651,6 +714,8 @@ class UIBVSController(_ServoCore):
                 return self._start_probing(
                     e, q, f"initial J ill-conditioned (cond {self._last_cond:.3g}); probing"
                 )
+        if self._take_reacquired() and self._reprobes < cfg.max_reprobes:
+            return self._trouble("the target left the view; J re-probed where it is seen", e, q)
         jumped = self._jump(J, e, q)
         if jumped is not None:
             return jumped

@@ -394,7 +394,12 @@ class TaskRunner:
         if js.stamp_ns <= self._grasp_sent_ns:
             return out  # measured before the robot got the gripper command
         step = _GRASP_STEPS[self._grasp_step or 0]
-        if step == "lower" and js.gripper_lowered:
+        judged = js.verdict is not None and js.task_id == task.spec.task_id
+        if judged and js.verdict == "failed":
+            # The robot knows the target (e.g. the fingers closed on the wrong object).
+            self._end(task, "failed", f"the robot judged the grasp: {js.verdict_reason}", now_ns)
+            out.commands.append(self._hold_command(task))
+        elif step == "lower" and js.gripper_lowered:
             self._grasp_step = 1
             task.reason = "gripper lowered; closing"
             out.commands.append(self._gripper(task, "close", now_ns))
@@ -404,7 +409,11 @@ class TaskRunner:
             task.reason = f"holding {js.grasped}; lifting it"
             out.commands.append(self._gripper(task, "raise", now_ns))
         elif step == "raise" and not js.gripper_lowered:
-            if js.grasped is not None and js.grasped == self._held:
+            if judged:  # a robot that judges grasps: its verdict (success) is the outcome
+                held = js.grasped or self._held
+                why = f"grasped {held} and lifted it; the robot judged: {js.verdict_reason}"
+                self._end(task, "succeeded", why, now_ns)
+            elif js.grasped is not None and js.grasped == self._held:
                 self._end(task, "succeeded", f"grasped {js.grasped} and lifted it", now_ns)
             else:
                 self._end(task, "failed", f"dropped {self._held} while lifting it", now_ns)

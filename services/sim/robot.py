@@ -252,7 +252,21 @@ class SimRobot:
             gripper_opening=float(p.finger_opening()),
             gripper_lowered=bool(p.gripper_lowered),
             grasped=None if held is None else self.names.get(held, held),
+            **self._verdict_fields(),
         )
+
+    def _verdict_fields(self) -> dict[str, Any]:
+        """The active task's id and, once the grasp task has an outcome, its verdict."""
+        run = self.run
+        if run is None:
+            return {}
+        task = run.grasp_task
+        out: dict[str, Any] = {"task_id": run.task_id}
+        if run.grasp and task is not None and task.outcome is not None:
+            o = task.outcome
+            out["verdict"] = "succeeded" if o.success else "failed"
+            out["verdict_reason"] = o.reason if o.success else f"{o.failure}: {o.reason}"
+        return out
 
     def camera_frame(self, frame_id: int, encoding: str = "raw") -> CameraFrame:
         """The camera's view, stamped with :attr:`state_ns`: a re-published view of an unchanged

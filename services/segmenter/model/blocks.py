@@ -103,10 +103,16 @@ class FiLM(nn.Module):
     ``x`` is (B, N, D) tokens; ``c`` is (B, E) conditioning (the projected text embedding).
     """
 
-    def __init__(self, cond_dim: int, dim: int) -> None:
+    def __init__(self, cond_dim: int, dim: int, identity: bool = False) -> None:
         super().__init__()
         self.gamma = nn.Linear(cond_dim, dim)
         self.beta = nn.Linear(cond_dim, dim)
+        if identity:
+            # Starts as x -> x whatever the text, so adding FiLM to a trained model (or to a
+            # tap whose features the decoder already uses) changes nothing until it learns.
+            for lin, bias in ((self.gamma, 1.0), (self.beta, 0.0)):
+                nn.init.zeros_(lin.weight)
+                nn.init.constant_(lin.bias, bias)
 
     def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
         return self.gamma(cond).unsqueeze(1) * x + self.beta(cond).unsqueeze(1)

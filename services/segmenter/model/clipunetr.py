@@ -2,7 +2,9 @@
 
 Shapes for ViT-B/16 at 224 (grid g = 14) with widths [c1, c2, c3, c4]:
 
-- FiLM on the last-tap tokens, then ``bottleneck`` (residual conv block D -> c4) at g: d5.
+- FiLM on the last-tap tokens (``film="all"``: on every tap's tokens, a departure that lets
+  the decoder's skips read the prompt too; see docs/model.md), then ``bottleneck``
+  (residual conv block D -> c4) at g: d5.
 - extra encoders: raw image -> ConvNormAct(3 -> c1) at H (e0); taps 1..3 -> repeated
   (upsample x2, 3x3 conv, InstanceNorm, LeakyReLU) to H/2 (c2), H/4 (c3), H/8 (c4), i.e.
   x8, x4, x2 of the grid for patch 16 (the step counts follow log2(patch size)).
@@ -42,6 +44,7 @@ class CLIPUNetrConfig:
     widths: tuple[int, int, int, int] = (64, 128, 256, 512)
     taps: tuple[int, int, int, int] | None = None  # 1-based blocks; None: 1/4, 1/2, 3/4, end
     negative_slope: float = 0.01
+    film: str = "last"  # "last": the paper (last tap only); "all": every tap
 
     def resolve(self, backbone: BackboneConfig) -> CLIPUNetrConfig:
         taps = self.taps or backbone.default_taps((0.25, 0.5, 0.75, 1.0))
@@ -50,10 +53,13 @@ class CLIPUNetrConfig:
             raise ValueError(f"clipunetr widths must be 4 positive ints, got {self.widths}")
         if len(taps) != 4:
             raise ValueError(f"clipunetr needs 4 taps, got {taps}")
+        if self.film not in ("last", "all"):
+            raise ValueError(f"clipunetr film must be 'last' or 'all', got {self.film!r}")
         return CLIPUNetrConfig(
             widths=widths,
             taps=tuple(int(t) for t in taps),
             negative_slope=float(self.negative_slope),
+            film=self.film,
         )
 
 
@@ -74,6 +80,9 @@ class CLIPUNetr(SegmentationModel):
         c1, c2, c3, c4 = cfg.widths
         levels = max(1, round(math.log2(p)))  # x2 steps from the grid to the full size
         self.film = FiLM(e, d)
+        self.film_taps = nn.ModuleList(
+            FiLM(e, d, identity=True) for _ in range(3 if cfg.film == "all" else 0)
+        )
         self.enc_image = ConvNormAct(3, c1, negative_slope=a)
         self.enc_taps = nn.ModuleList(
             UpEncoder(d, c, max(1, levels - k), negative_slope=a)
@@ -99,7 +108,11 @@ class CLIPUNetr(SegmentationModel):
         # Skips finest first: image at H, tap1 at H/2, tap2 at H/4, tap3 at H/8.
         skips = [self.enc_image(images.contiguous(memory_format=torch.channels_last))]
         for k, (enc, tok) in enumerate(zip(self.enc_taps, early, strict=True), start=1):
-            skips.append(enc(tokens_to_grid(tok, grid), (max(1, h >> k), max(1, w >> k))))
+            if self.film_taps:
+                g = tokens_to_grid(self.film_taps[k - 1](tok[:, 1:], text), grid, has_cls=False)
+            else:
+                g = tokens_to_grid(tok, grid)
+            skips.append(enc(g, (max(1, h >> k), max(1, w >> k))))
         x = self.bottleneck(tokens_to_grid(self.film(last[:, 1:], text), grid, has_cls=False))
         features = [x]
         for stage, skip in zip(self.stages, reversed(skips), strict=True):

@@ -50,6 +50,10 @@ class TrainConfig:
     cache: str | None = None
     model_kwargs: dict[str, Any] = field(default_factory=dict)
     progress: bool = True
+    init: str | None = None
+    text_warmup: int = 0
+    text_warmup_lr: float = 1e-3
+    freeze_text: bool = False
 
     def __post_init__(self) -> None:
         checks = [
@@ -64,6 +68,8 @@ class TrainConfig:
             (self.log_every >= 1, f"--log-every must be >= 1, got {self.log_every}"),
             (self.save_every >= 0, f"--save-every must be >= 0, got {self.save_every}"),
             (self.seed >= 0, f"--seed must be >= 0, got {self.seed}"),
+            (self.text_warmup >= 0, f"--text-warmup must be >= 0, got {self.text_warmup}"),
+            (self.text_warmup_lr > 0, f"--text-warmup-lr must be > 0, got {self.text_warmup_lr}"),
         ]
         for ok, message in checks:
             if not ok:

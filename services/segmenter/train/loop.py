@@ -19,6 +19,8 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
+import json
 import os
 import random
 import shlex
@@ -216,6 +218,32 @@ def train(
     ).to(device)
     mcfg = model.config
     assert mcfg is not None
+    fresh = not (cfg.resume and latest_state(out) is not None)
+    if cfg.init and fresh:
+        new = init_from_checkpoint(model, cfg.init)
+        if info.is_main:
+            print(f"--init {cfg.init}: loaded; new (untrained) tensors: {', '.join(new) or 'none'}")
+    if cfg.text_warmup and fresh:
+        from services.segmenter.train.text_warmup import warmup_text_tower
+
+        result = warmup_text_tower(
+            model,
+            steps=cfg.text_warmup,
+            lr=cfg.text_warmup_lr,
+            seed=cfg.seed,
+            progress=cfg.progress and info.is_main,
+        )
+        if info.is_main:
+            (out / "text-warmup.json").write_text(json.dumps(dataclasses.asdict(result), indent=2))
+            kind, colour, part = result.accuracy
+            print(
+                f"text warm-up: {result.steps} steps, held-out accuracy kind {kind:.3f} "
+                f"colour {colour:.3f} part {part:.3f}, mean cosine {result.mean_cosine:.3f}"
+            )
+    if cfg.freeze_text:
+        from services.segmenter.train.text_warmup import freeze_text_tower
+
+        freeze_text_tower(model.backbone.clip)
     if train_data is None:
         train_data, val_data = build_datasets(cfg, model, info)
     elif cfg.val and val_data is None:
@@ -436,6 +464,50 @@ def train(
     }
 
 
+def init_from_checkpoint(model: nn.Module, directory: str | os.PathLike[str]) -> list[str]:
+    """Warm-start ``model`` from a checkpoint folder's weights; returns the tensors it lacked.
+
+    For a model that grows new modules (e.g. ``film="all"`` on a ``film="last"`` checkpoint):
+    every tensor of the checkpoint must exist in ``model`` with the same shape; tensors the
+    checkpoint lacks keep their fresh initialisation.
+    """
+    from safetensors.torch import load_file
+
+    path = Path(directory) / "model.safetensors"
+    if not path.is_file():
+        raise FileNotFoundError(f"--init {directory}: no model.safetensors there")
+    saved = load_file(str(path))
+    own = model.state_dict()
+    unknown = sorted(k for k in saved if k not in own)
+    if unknown:
+        raise ValueError(
+            f"--init {directory}: {len(unknown)} tensors are not in this model "
+            f"(e.g. {unknown[0]}); pick a checkpoint of the same model family"
+        )
+    wrong = [k for k, v in saved.items() if tuple(v.shape) != tuple(own[k].shape)]
+    if wrong:
+        raise ValueError(
+            f"--init {directory}: {wrong[0]} has shape {tuple(saved[wrong[0]].shape)}, this "
+            f"model wants {tuple(own[wrong[0]].shape)}; use the same backbone and widths"
+        )
+    model.load_state_dict({k: v.to(own[k].dtype) for k, v in saved.items()}, strict=False)
+    return sorted(k for k in own if k not in saved)
+
+
+def parse_model_args(items: Sequence[str] | None) -> dict[str, Any]:
+    """``["film=all", "widths=[8,16,32,64]"]`` -> kwargs; values are JSON, else strings."""
+    out: dict[str, Any] = {}
+    for item in items or ():
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise ValueError(f"--model-arg wants KEY=VALUE, got {item!r}")
+        try:
+            out[key.strip()] = json.loads(value)
+        except json.JSONDecodeError:
+            out[key.strip()] = value
+    return out
+
+
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
     return TrainConfig(
         model=args.model,
@@ -467,6 +539,11 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         augment=not args.no_augment,
         threads=args.threads,
         cache=args.cache,
+        model_kwargs=parse_model_args(getattr(args, "model_arg", None)),
+        init=getattr(args, "init", None),
+        text_warmup=getattr(args, "text_warmup", 0),
+        text_warmup_lr=getattr(args, "text_warmup_lr", 1e-3),
+        freeze_text=getattr(args, "freeze_text", False),
     )
 
 
