@@ -97,6 +97,9 @@ def samples() -> dict[str, Message]:
             gripper_opening=0.05,
             gripper_lowered=True,
             grasped="banana",
+            task_id="t-7",
+            verdict="failed",
+            verdict_reason="wrong_object: closed on mug-1, not banana-2",
         ),
         "joints-minimal": JointState(robot="arm-1", frame_id=11, q=np.array([1.0, 2.0])),
         "joints-empty": JointState(robot="arm-1", frame_id=12, q=[]),
@@ -288,12 +291,25 @@ def test_version_mismatch_is_refused_with_what_to_do() -> None:
         decode(older)
 
 
+def test_joint_state_verdict_needs_its_task_and_a_known_value() -> None:
+    js = SAMPLES["joints-full"]
+    back = decode(encode(js), JointState)
+    assert (back.task_id, back.verdict, back.verdict_reason) == (
+        "t-7", "failed", "wrong_object: closed on mug-1, not banana-2"
+    )  # fmt: skip
+    assert JointState.VERSION == 2  # v2 added task_id / verdict / verdict_reason
+    with pytest.raises(ContractError, match="needs the task_id"):
+        JointState(robot="arm-1", frame_id=1, q=[0.0], verdict="succeeded")
+    with pytest.raises(ContractError, match="'succeeded', 'failed' or null"):
+        JointState(robot="arm-1", frame_id=1, q=[0.0], task_id="t", verdict="maybe")  # type: ignore[arg-type]
+
+
 def test_wrong_type_is_refused() -> None:
     payload = encode(SAMPLES["joints-full"])
     with pytest.raises(ContractError) as exc:
         decode(payload, CameraFrame)
     assert "expected camera v1 (CameraFrame)" in str(exc.value)
-    assert "received joints v1" in str(exc.value)
+    assert f"received joints v{JointState.VERSION}" in str(exc.value)
     unknown = reframe(payload, lambda h: h.update(type="pointcloud"))
     with pytest.raises(ContractError, match="unknown message type 'pointcloud'"):
         decode(unknown)
