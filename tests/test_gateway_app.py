@@ -16,7 +16,12 @@ from fastapi.testclient import TestClient
 from services.bus.messages import JointState, TaskSpec, TaskStatus
 from services.gateway.app import create_app
 from services.gateway.bus import InMemoryBus
+from services.gateway.security import SecuritySettings
 from services.gateway.settings import MAX_PROMPT_LENGTH, GatewaySettings
+
+OPEN = SecuritySettings.disabled(rate_limit=None)
+"""These tests are about the API itself: no keys, no rate limit (tests/test_gateway_security.py
+covers both)."""
 
 S = 1_000_000_000
 
@@ -48,7 +53,7 @@ def bus(clock: Clock) -> InMemoryBus:
 @pytest.fixture
 def client(bus: InMemoryBus, clock: Clock) -> Iterator[TestClient]:
     settings = GatewaySettings(robot_timeout_s=3.0, ack_timeout_s=5.0, status_timeout_s=20.0)
-    with TestClient(create_app(bus, settings, clock=clock)) as c:
+    with TestClient(create_app(bus, settings, clock=clock, security=OPEN)) as c:
         yield c
 
 
@@ -372,7 +377,7 @@ def test_healthz(client: TestClient, bus: InMemoryBus) -> None:
 def test_openapi_docs(client: TestClient) -> None:
     assert client.get("/docs").status_code == 200
     spec = client.get("/openapi.json").json()
-    assert set(spec["paths"]) == {
+    assert set(spec["paths"]) >= {
         "/v1/tasks",
         "/v1/tasks/{task_id}",
         "/v1/robots",
@@ -385,7 +390,7 @@ def test_openapi_docs(client: TestClient) -> None:
 
 
 def test_lifespan_starts_and_closes_the_bus(bus: InMemoryBus) -> None:
-    app = create_app(bus)
+    app = create_app(bus, security=OPEN)
     assert not bus.started
     with TestClient(app):
         assert bus.started and not bus.closed
@@ -397,8 +402,9 @@ def test_gateway_never_imports_torch() -> None:
         "import sys\n"
         "import services.gateway.app as app\n"
         "from services.gateway.bus import InMemoryBus\n"
-        "import services.gateway.zenoh_bus, services.gateway.cli\n"
-        "app.create_app(InMemoryBus())\n"
+        "from services.gateway.security import SecuritySettings\n"
+        "import services.gateway.zenoh_bus, services.gateway.cli, services.gateway.store\n"
+        "app.create_app(InMemoryBus(), security=SecuritySettings.disabled(), db=':memory:')\n"
         "print('torch' in sys.modules)\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)

@@ -10,6 +10,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
+from pathlib import Path
 from typing import Any
 
 import httpx
@@ -30,6 +31,7 @@ from services.bus.runtime import (
 )
 from services.bus.session import BusSettings, open_session
 from services.gateway.app import create_app
+from services.gateway.security import SecuritySettings
 from services.gateway.settings import GatewaySettings
 from services.gateway.zenoh_bus import ZenohGatewayBus
 
@@ -98,7 +100,11 @@ def client(endpoint: str) -> Iterator[TestClient]:
     bus = ZenohGatewayBus.open(
         settings_for(endpoint), instance="gw-test", republish_interval_s=0.1, give_up_s=5.0
     )
-    app = create_app(bus, GatewaySettings(robot_timeout_s=1.0, ack_timeout_s=5.0))
+    app = create_app(
+        bus,
+        GatewaySettings(robot_timeout_s=1.0, ack_timeout_s=5.0),
+        security=SecuritySettings.disabled(rate_limit=None),
+    )
     try:
         with TestClient(app) as c:
             yield c
@@ -218,9 +224,11 @@ def test_tasks_travel_over_the_bus(client: TestClient, peer: zenoh.Session, robo
 
 
 def test_the_command_serves_and_stops_cleanly_on_sigterm(
-    endpoint: str, peer: zenoh.Session
+    endpoint: str, peer: zenoh.Session, tmp_path: Path
 ) -> None:
     port = free_port()
+    key = "zenoh-test-" + "k" * 24
+    (tmp_path / "keys").write_text(f"{key}\n")
     cmd = [
         sys.executable,
         "-m",
@@ -230,14 +238,19 @@ def test_the_command_serves_and_stops_cleanly_on_sigterm(
         "--instance",
         "gw-proc",
         "--log-level",
-        "warning",
+        "info",  # with uvicorn's access log, which must not show the key
+        "--api-keys-file",
+        str(tmp_path / "keys"),
+        "--db",
+        str(tmp_path / "gateway.sqlite3"),
         "--mode",
         "client",
         "--connect",
         endpoint,
         "--no-multicast",
     ]
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    env = {k: v for k, v in os.environ.items() if not k.startswith("PROMPTSERVO_")}
+    env["PYTHONUNBUFFERED"] = "1"
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     try:
 
@@ -249,10 +262,19 @@ def test_the_command_serves_and_stops_cleanly_on_sigterm(
 
         assert until(healthy, timeout=15.0, every=0.1) and proc.poll() is None, proc.stderr
         assert until(lambda: live_instances(peer, "gateway") == ["gw-proc"], timeout=3.0)
+        base = f"http://127.0.0.1:{port}"
+        assert httpx.get(f"{base}/v1/tasks", timeout=2).status_code == 401
+        assert httpx.get(f"{base}/v1/tasks?token={key}&limit=3", timeout=2).status_code == 200
+        auth = {"Authorization": f"Bearer {key}"}
+        assert httpx.get(f"{base}/v1/robots", headers=auth, timeout=2).status_code == 200
+        assert "promptservo_gateway_http_requests_total" in httpx.get(f"{base}/metrics").text
         proc.send_signal(signal.SIGTERM)
         out, err = proc.communicate(timeout=10)
         assert proc.returncode == 0, err
         assert "Traceback" not in err
+        assert "GET /v1/tasks?limit=3 HTTP/1.1" in out + err  # logged, without the token
+        assert key not in out + err
+        assert (tmp_path / "gateway.sqlite3").is_file()
         assert until(lambda: live_instances(peer, "gateway", timeout=0.3) == [], timeout=3.0)
     finally:
         if proc.poll() is None:

@@ -53,9 +53,13 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
+API_KEY = "e2e-test-key-0123456789abcdef"  # the gateway runs with auth on, as deployed
+
+
 def http(method: str, url: str, body: Any = None) -> tuple[int, Any]:
     data = None if body is None else json.dumps(body).encode()
     req = urllib.request.Request(url, data=data, method=method)
+    req.add_header("Authorization", f"Bearer {API_KEY}")
     req.add_header("Content-Type", "application/json")
     try:
         with urllib.request.urlopen(req, timeout=5) as resp:
@@ -138,7 +142,21 @@ def start_stack(
     )  # noqa: E501
     sim = [PY, "-m", "services.sim", "--instance", "sim-0", "--scene", SCENE, "--out", str(tmp)]
     sup.start(ProcessSpec("sim", [*sim, "--no-video", *bus], ready=live("sim", "sim-0")))
-    gw = [PY, "-m", "services.gateway", "--instance", "gw-0", "--port", str(gport), *bus]
+    (tmp / "api-keys").write_text(f"# test key\n{API_KEY}\n")
+    gw = [
+        PY,
+        "-m",
+        "services.gateway",
+        "--instance",
+        "gw-0",
+        "--port",
+        str(gport),
+        *bus,
+        "--api-keys-file",
+        str(tmp / "api-keys"),
+        "--db",
+        str(tmp / "gateway.sqlite3"),
+    ]
     sup.start(
         ProcessSpec(
             "gateway", gw, ready=lambda: port_open("127.0.0.1", gport) and live("gateway", "gw-0")()

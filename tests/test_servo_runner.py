@@ -30,9 +30,14 @@ class Plant:
 
 def spec(task_id: str = "t1", grasp: bool = False, **kw: object) -> TaskSpec:
     return TaskSpec(
-        robot=ROBOT, frame_id=0, task_id=task_id, prompt="the red apple", grasp=grasp,
-        created_ns=kw.pop("created_ns", 1), **kw,  # type: ignore[arg-type]
-    )  # fmt: skip
+        robot=ROBOT,
+        frame_id=0,
+        task_id=task_id,
+        prompt="the red apple",
+        grasp=grasp,
+        created_ns=kw.pop("created_ns", 1),
+        **kw,  # type: ignore[arg-type]
+    )
 
 
 def observe(
@@ -40,14 +45,25 @@ def observe(
 ) -> tuple[JointState, Constraints]:
     fid = next(plant.frame)
     js = JointState(
-        robot=ROBOT, frame_id=fid, stamp_ns=now, q=plant.q.copy(), dq=np.zeros(3),
-        gripper_lowered=lowered, grasped=grasped,
-    )  # fmt: skip
+        robot=ROBOT,
+        frame_id=fid,
+        stamp_ns=now,
+        q=plant.q.copy(),
+        dq=np.zeros(3),
+        gripper_lowered=lowered,
+        grasped=grasped,
+    )
     e = plant.error() if found else np.zeros(0)
     c = Constraints(
-        robot=ROBOT, frame_id=fid, source_frame_id=fid, source_stamp_ns=now, found=found,
-        error=e, task_id="t1", reason="" if found else "target lost: no pixels",
-    )  # fmt: skip
+        robot=ROBOT,
+        frame_id=fid,
+        source_frame_id=fid,
+        source_stamp_ns=now,
+        found=found,
+        error=e,
+        task_id="t1",
+        reason="" if found else "target lost: no pixels",
+    )
     return js, c
 
 
@@ -244,25 +260,49 @@ def test_the_robots_grasp_verdict_decides_the_outcome() -> None:
 
     def joints(runner: TaskRunner, plant: Plant, t: int, **kw: object) -> list[str]:
         js, _ = observe(plant, t)
-        js = JointState(**{**{f: getattr(js, f) for f in ("robot", "frame_id", "stamp_ns", "q")},
-                           **kw})  # type: ignore[arg-type]  # fmt: skip
+        js = JointState(
+            **{**{f: getattr(js, f) for f in ("robot", "frame_id", "stamp_ns", "q")}, **kw}
+        )  # type: ignore[arg-type]
         out = runner.on_joints(js, t)
         return [c.gripper for c in out.commands] + [s.state for s in out.statuses]
 
     # Wrong object: the fingers hold something, the robot says it is not the target.
     runner, plant, sent = grasping_runner()
     assert joints(runner, plant, sent + 10, gripper_lowered=True) == ["close", "grasping"]
-    got = joints(runner, plant, sent + 20, gripper_lowered=True, grasped="mug-1", task_id="t1",
-                 verdict="failed", verdict_reason="wrong_object: closed on mug-1, not apple-3")  # fmt: skip
+    got = joints(
+        runner,
+        plant,
+        sent + 20,
+        gripper_lowered=True,
+        grasped="mug-1",
+        task_id="t1",
+        verdict="failed",
+        verdict_reason="wrong_object: closed on mug-1, not apple-3",
+    )
     assert got == ["none", "failed"]  # a hold, then the failure
     assert "wrong_object" in (runner.status("t1").reason or "")  # type: ignore[union-attr]
 
     # A verdict about another task is ignored; the success verdict ends the task.
     runner, plant, sent = grasping_runner()
-    assert joints(runner, plant, sent + 10, gripper_lowered=True, task_id="old",
-                  verdict="failed", verdict_reason="x") == ["close", "grasping"]  # fmt: skip
-    assert joints(runner, plant, sent + 20, gripper_lowered=True, grasped="apple-3",
-                  task_id="t1") == ["raise", "grasping"]  # fmt: skip
-    assert joints(runner, plant, sent + 30, grasped="apple-3", task_id="t1",
-                  verdict="succeeded", verdict_reason="carried apple-3 10 cm") == ["succeeded"]  # fmt: skip
+    assert joints(
+        runner,
+        plant,
+        sent + 10,
+        gripper_lowered=True,
+        task_id="old",
+        verdict="failed",
+        verdict_reason="x",
+    ) == ["close", "grasping"]
+    assert joints(
+        runner, plant, sent + 20, gripper_lowered=True, grasped="apple-3", task_id="t1"
+    ) == ["raise", "grasping"]
+    assert joints(
+        runner,
+        plant,
+        sent + 30,
+        grasped="apple-3",
+        task_id="t1",
+        verdict="succeeded",
+        verdict_reason="carried apple-3 10 cm",
+    ) == ["succeeded"]
     assert "carried apple-3" in (runner.status("t1").reason or "")  # type: ignore[union-attr]

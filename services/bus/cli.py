@@ -15,12 +15,27 @@ def _router(args: argparse.Namespace) -> int:
     from services.cli import CliError
 
     try:
-        listen = args.listen or list(BusSettings.from_env(os.environ).listen) or [DEFAULT_LISTEN]
+        env = BusSettings.from_env(os.environ)
+        config_file = args.zenoh_config
+        listen = args.listen or list(env.listen)
+        multicast = not args.no_multicast
+        if config_file is not None:
+            # The file decides what the flags leave open: its listen endpoints (a TLS-only
+            # config refuses the tcp default) and its multicast setting.
+            in_file = BusSettings(config_file=config_file)
+            if not listen:
+                eps = in_file.file_setting("listen/endpoints")
+                eps = eps.get("router") if isinstance(eps, dict) else eps
+                listen = [str(e) for e in eps] if isinstance(eps, list) else []
+            file_multicast = in_file.file_setting("scouting/multicast/enabled")
+            if multicast and isinstance(file_multicast, bool):
+                multicast = file_multicast
+        listen = listen or [DEFAULT_LISTEN]
         return run_router(
             listen,
             connect=args.connect or (),
-            config_file=args.zenoh_config,
-            multicast=not args.no_multicast,
+            config_file=config_file,
+            multicast=multicast,
         )
     except BusConfigError as exc:
         raise CliError(str(exc)) from None
@@ -41,8 +56,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         action="append",
         metavar="ENDPOINT",
         default=None,
-        help=f"endpoint to listen on (repeatable; default PROMPTSERVO_ZENOH_LISTEN or "
-        f"{DEFAULT_LISTEN})",
+        help=f"endpoint to listen on (repeatable; default PROMPTSERVO_ZENOH_LISTEN, else the "
+        f"config file's, else {DEFAULT_LISTEN})",
     )
     p.add_argument(
         "--connect",
@@ -55,7 +70,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--zenoh-config",
         metavar="FILE",
         default=None,
-        help="json5 zenoh config used as the base (TLS, auth, access control)",
+        help="json5 zenoh config used as the base (TLS, auth, access control; see "
+        "deploy/zenoh/); its listen endpoints and multicast setting apply unless --listen / "
+        "--no-multicast are given",
     )
     p.add_argument(
         "--no-multicast",

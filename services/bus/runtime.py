@@ -629,7 +629,10 @@ def request(
         if reply.ok is not None:
             return decode(reply.ok.payload, reply_type)
         if reply.err is not None:
-            raise BusRequestError(f"{key} refused the request: {reply.err.payload.to_string()}")
+            text = reply.err.payload.to_string()
+            if text == "Timeout":  # Zenoh's own error reply when the query times out
+                break
+            raise BusRequestError(f"{key} refused the request: {text}")
     raise BusRequestError(
         f"no reply from {key} within {timeout:g} s: is the service behind it alive? "
         "(check its liveliness under promptservo/alive/)"

@@ -76,6 +76,33 @@ def _split(value: str) -> list[str]:
     return [p for p in value.replace(",", " ").split() if p]
 
 
+_CONFIG_FILES: Final = (
+    "transport/link/tls/root_ca_certificate",
+    "transport/link/tls/listen_certificate",
+    "transport/link/tls/listen_private_key",
+    "transport/link/tls/connect_certificate",
+    "transport/link/tls/connect_private_key",
+    "transport/auth/usrpwd/dictionary_file",
+)
+
+
+def _check_config_files(config: zenoh.Config, source: str | None) -> None:
+    """Name a missing certificate, key or password file: Zenoh itself only reports a client's
+    missing file as "Unable to connect", which reads like a network fault."""
+    missing = []
+    for key in _CONFIG_FILES:
+        value = json.loads(config.get_json(key))
+        if isinstance(value, str) and value and not Path(value).is_file():
+            missing.append(f"{key.rsplit('/', 1)[-1]} {value!r}")
+    if missing:
+        raise BusConfigError(
+            f"zenoh config {source or '(flags)'!r} names files that do not exist: "
+            f"{'; '.join(missing)}. Relative paths are read from the working directory "
+            f"({os.getcwd()}); make the files with deploy/zenoh/make-certs.sh, or run from the "
+            "folder they are relative to (see deploy/zenoh/README.md)"
+        )
+
+
 @dataclass(frozen=True)
 class BusSettings:
     """How to join the bus. ``None`` means: leave it to the config file or Zenoh's default."""
@@ -144,18 +171,28 @@ class BusSettings:
             connect_wait_s=wait,
         )
 
+    def _load_file(self) -> zenoh.Config:
+        if self.config_file is None:
+            return zenoh.Config()
+        path = Path(self.config_file)
+        if not path.is_file():
+            raise BusConfigError(f"zenoh config file {str(path)!r} does not exist")
+        try:
+            return zenoh.Config.from_file(str(path))
+        except zenoh.ZError as exc:
+            raise BusConfigError(f"zenoh config file {str(path)!r} is invalid: {exc}") from None
+
+    def file_setting(self, key: str) -> object:
+        """The config file's value of ``key`` (e.g. ``listen/endpoints``), decoded; None when
+        there is no file or it leaves ``key`` at Zenoh's default."""
+        if self.config_file is None:
+            return None
+        value = json.loads(self._load_file().get_json(key))
+        return None if value == json.loads(zenoh.Config().get_json(key)) else value
+
     def to_config(self) -> zenoh.Config:
         """The ``zenoh.Config`` these settings describe."""
-        if self.config_file is not None:
-            path = Path(self.config_file)
-            if not path.is_file():
-                raise BusConfigError(f"zenoh config file {str(path)!r} does not exist")
-            try:
-                config = zenoh.Config.from_file(str(path))
-            except zenoh.ZError as exc:
-                raise BusConfigError(f"zenoh config file {str(path)!r} is invalid: {exc}") from None
-        else:
-            config = zenoh.Config()
+        config = self._load_file()
         entries: list[tuple[str, object]] = []
         if self.mode is not None:
             entries.append(("mode", self.mode))
@@ -170,6 +207,7 @@ class BusSettings:
                 config.insert_json5(key, json.dumps(value))
             except zenoh.ZError as exc:
                 raise BusConfigError(f"zenoh rejects {key} = {value!r}: {exc}") from None
+        _check_config_files(config, self.config_file)
         return config
 
     def describe(self) -> str:

@@ -25,6 +25,14 @@ import numpy as np
 
 from services.bus import keys
 from services.bus.messages import Constraints, FrameCounter, MaskFrame, TaskSpec
+from services.bus.observability import (
+    ObservabilitySettings,
+    ServiceMetrics,
+    add_observability_arguments,
+    configure_logging_from_args,
+    log_ids,
+    start_metrics,
+)
 from services.bus.runtime import (
     FifoSubscriber,
     LatestSubscriber,
@@ -41,7 +49,15 @@ from services.bus.session import BusSettings, add_bus_arguments, open_session
 from services.composer.constraints import CONSTRAINTS, Composition, Heuristics, compose
 from services.sim.task import TaskConfig, select_constraints
 
-__all__ = ["DEFAULT_CONSTRAINTS", "SERVICE", "ComposerState", "add_arguments", "main", "run"]
+__all__ = [
+    "DEFAULT_CONSTRAINTS",
+    "SERVICE",
+    "ComposerMetrics",
+    "ComposerState",
+    "add_arguments",
+    "main",
+    "run",
+]
 
 SERVICE = "composer"
 DEFAULT_CONSTRAINTS: tuple[str, ...] = ("p2p", "par")
@@ -82,7 +98,10 @@ class ComposerState:
         bad = [n for n in names if n not in CONSTRAINTS]
         if bad:
             log.warning(
-                "task %s asks for unknown constraints %s; using defaults", spec.task_id, bad
+                "task %s asks for unknown constraints %s; using defaults",
+                spec.task_id,
+                bad,
+                extra=log_ids(spec.robot, spec.task_id),
             )
             names = DEFAULT_CONSTRAINTS
         self._tasks[spec.task_id] = tuple(names)
@@ -101,7 +120,12 @@ class ComposerState:
             names = DEFAULT_CONSTRAINTS
             if mask.task_id and mask.task_id not in self._warned:
                 self._warned.add(mask.task_id)
-                log.info("task %s not seen; composing %s", mask.task_id, ",".join(names))
+                log.info(
+                    "task %s not seen; composing %s",
+                    mask.task_id,
+                    ",".join(names),
+                    extra=log_ids(mask.robot, mask.task_id),
+                )
         track = self._tracks.get(mask.robot)
         if track is None or track.task_id != mask.task_id or track.requested != names:
             track = _Track(mask.task_id, names)
@@ -114,7 +138,13 @@ class ComposerState:
             )
             track.constraints = chosen
             if note:
-                log.info("%s task %s: %s", mask.robot, mask.task_id, note)
+                log.info(
+                    "%s task %s: %s",
+                    mask.robot,
+                    mask.task_id,
+                    note,
+                    extra=log_ids(mask.robot, mask.task_id),
+                )
                 comp = self._compose(prob, chosen, track.direction)
         if comp.features is not None:
             track.direction = comp.features.direction
@@ -164,6 +194,38 @@ def to_message(
     )
 
 
+COMPOSE_BUCKETS = (0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0)
+
+
+class ComposerMetrics:
+    """The composer's Prometheus metrics (listed in docs/architecture.md, "Metrics and logs")."""
+
+    def __init__(self, instance: str) -> None:
+        m = self.base = ServiceMetrics(SERVICE, instance)
+        self.masks_in = m.counter("promptservo_masks_in_total", "masks received", ["robot"])
+        self.superseded = m.counter(
+            "promptservo_masks_superseded_total",
+            "masks skipped because a newer one of the same robot was already waiting",
+            ["robot"],
+        )
+        self.constraints_out = m.counter(
+            "promptservo_constraints_out_total", "constraint messages published", ["robot"]
+        )
+        self.target_lost = m.counter(
+            "promptservo_target_lost_total",
+            "constraint messages published with found=False (no target in the mask)",
+            ["robot"],
+        )
+        self.failures = m.counter(
+            "promptservo_compose_failures_total", "masks that could not be composed", ["robot"]
+        )
+        self.seconds = m.histogram(
+            "promptservo_compose_seconds",
+            "wall time of composing one mask into constraints",
+            buckets=COMPOSE_BUCKETS,
+        )
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--instance", default=None, help="instance id (default: composer-HOST-PID)")
     parser.add_argument(
@@ -174,11 +236,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--log-level", default="INFO", help="logging level (INFO)")
     add_bus_arguments(parser)
+    add_observability_arguments(parser)
 
 
 def run(args: argparse.Namespace, stop: ShutdownFlag | threading.Event) -> int:
     settings = BusSettings.from_args(args)
     instance = args.instance or default_instance_id(SERVICE)
+    obs = ObservabilitySettings.from_args(args)
+    metrics = ComposerMetrics(instance)
     state = ComposerState(Heuristics(), args.threshold, args.min_support)
     counter = FrameCounter()
     session = open_session(settings)
@@ -195,7 +260,9 @@ def run(args: argparse.Namespace, stop: ShutdownFlag | threading.Event) -> int:
     token = declare_liveliness(session, SERVICE, instance)
     log.info("composer %s up (%s)", instance, settings.describe())
     composed = 0
+    exporter = None
     try:
+        exporter = start_metrics(metrics.base, obs)
         while not stop.is_set():
             while (spec := tasks.try_recv()) is not None:
                 state.on_task(spec)
@@ -204,21 +271,35 @@ def run(args: argparse.Namespace, stop: ShutdownFlag | threading.Event) -> int:
                 continue
             # newest-wins per robot: skip masks superseded by a newer one of the same robot
             batch = {mask.robot: mask}
+            metrics.masks_in.labels(mask.robot).inc()
             while (more := masks.try_recv()) is not None:
+                metrics.masks_in.labels(more.robot).inc()
+                if more.robot in batch:
+                    metrics.superseded.labels(more.robot).inc()
                 batch[more.robot] = more
             for robot, m in batch.items():
+                t0 = time.perf_counter()
                 try:
                     comp = state.compose(m)
                 except ValueError as exc:
-                    log.warning("cannot compose the mask of %s: %s", robot, exc)
+                    metrics.failures.labels(robot).inc()
+                    log.warning("cannot compose the mask of %s: %s", robot, exc,
+                                extra=log_ids(robot, m.task_id))  # fmt: skip
                     continue
+                metrics.seconds.observe(time.perf_counter() - t0)
                 pub = publishers.get(robot)
                 if pub is None:
                     pub = publishers[robot] = declare_publisher(session, robot, "constraints")
-                pub.put(to_message(m, comp, counter()))
+                msg = to_message(m, comp, counter())
+                pub.put(msg)
                 composed += 1
+                metrics.constraints_out.labels(robot).inc()
+                if not msg.found:
+                    metrics.target_lost.labels(robot).inc()
     finally:
         log.info("composer %s stopping after %d compositions", instance, composed)
+        if exporter is not None:
+            exporter.close()
         token.undeclare()
         for closable in (tasks, masks, info, *publishers.values()):
             closable.close()
@@ -237,10 +318,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def serve(args: argparse.Namespace) -> int:
     """Entry point of ``promptservo composer``: logging, signals, run."""
-    logging.basicConfig(
-        level=getattr(logging, str(args.log_level).upper(), logging.INFO),
-        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
-    )
+    args.instance = args.instance or default_instance_id(SERVICE)
+    configure_logging_from_args(SERVICE, args.instance, args)
     stop = install_signal_handlers()
     t0 = time.monotonic()
     code = run(args, stop)

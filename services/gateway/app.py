@@ -6,6 +6,12 @@ the handlers through ``app.state``, so there are no module globals and tests bui
 as they like. Startup starts the bus and a sweep of the task timeouts; shutdown (uvicorn's
 answer to SIGTERM or Ctrl-C) stops both.
 
+Around the routes: :class:`~services.gateway.security.SecurityMiddleware` (API keys on
+``/v1/``, rate limit, body size), CORS only when origins are configured, and
+:class:`~services.gateway.metrics.MetricsMiddleware` outermost, so ``GET /metrics`` counts the
+401s and 429s too. With ``db``, tasks live in a :class:`~services.gateway.store.TaskStore` as
+well and are read back (and reconciled, see :meth:`TaskRegistry.restore`) at the next start.
+
 Imports neither torch nor anything that does: the gateway runs on hosts without a GPU stack.
 """
 
@@ -16,15 +22,20 @@ import contextlib
 import logging
 import time
 from collections.abc import AsyncIterator, Callable
+from pathlib import Path
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, FastAPI, HTTPException, Query, Request, Response, status
 from fastapi.exceptions import RequestValidationError
+from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import JSONResponse
 
 from services import __version__
 from services.bus.messages import TaskState
+from services.bus.observability import log_ids
 from services.gateway.bus import GatewayBus
+from services.gateway.dashboard import router as dashboard_router
+from services.gateway.metrics import GatewayMetrics, MetricsMiddleware
 from services.gateway.models import (
     ErrorMessage,
     Health,
@@ -35,7 +46,10 @@ from services.gateway.models import (
     TaskSummary,
 )
 from services.gateway.registry import RobotBusyError, TaskRecord, TaskRegistry, UnknownTaskError
+from services.gateway.security import SecurityMiddleware, SecuritySettings, is_protected
+from services.gateway.segment import router as segment_router
 from services.gateway.settings import GatewaySettings
+from services.gateway.store import TaskStore
 
 __all__ = ["Gateway", "create_app", "router"]
 
@@ -50,11 +64,16 @@ Send a prompt, the arm servos onto what it refers to.
 A task moves through `queued` (accepted, waiting for a servo to pick it up), then `probing`
 (the servo estimates its Jacobian), `servoing`, `grasping`, and ends `succeeded`, `failed` or
 `cancelled`. Poll `GET /v1/tasks/{id}` to follow it; `DELETE` it to stop the arm.
+
+Every `/v1/` endpoint needs an API key: `Authorization: Bearer <key>` (a GET may pass
+`?token=<key>` instead). 401: no or a wrong key; 429: over the per-key rate limit (see
+`Retry-After`); 413: body too large.
 """
 
 
 class Gateway:
-    """What the handlers share: the bus, the task registry, the settings and the clock."""
+    """What the handlers share: the bus, the task registry, the settings and the clock (and
+    the metrics, and the task store when there is one)."""
 
     def __init__(
         self,
@@ -62,12 +81,17 @@ class Gateway:
         registry: TaskRegistry,
         settings: GatewaySettings,
         clock: Callable[[], int],
+        *,
+        metrics: GatewayMetrics | None = None,
+        store: TaskStore | None = None,
     ) -> None:
         self.bus = bus
         self.registry = registry
         self.settings = settings
         self.clock = clock
         self.started_ns = clock()
+        self.metrics = metrics if metrics is not None else GatewayMetrics()
+        self.store = store
 
     def sweep(self) -> list[TaskRecord]:
         """Apply the task timeouts; a task the gateway fails is also cancelled on the bus, in
@@ -75,7 +99,12 @@ class Gateway:
         ended = self.registry.expire()
         for record in ended:
             log.warning(
-                "task %s on %s %s: %s", record.id, record.robot, record.state, record.reason
+                "task %s on %s %s: %s",
+                record.id,
+                record.robot,
+                record.state,
+                record.reason,
+                extra=log_ids(record.robot, record.id),
             )
             if record.state == "failed":
                 self.bus.send_task(record.to_spec("cancel"))
@@ -289,6 +318,14 @@ def healthz(gateway: GatewayDep, response: Response) -> Health:
     return health
 
 
+@router.get("/metrics", include_in_schema=False)
+def metrics(request: Request) -> Response:
+    """Prometheus metrics of this gateway (text format; OpenMetrics when asked for)."""
+    gateway: Gateway = request.app.state.gateway
+    body, content_type = gateway.metrics.render(request.headers.get("accept"))
+    return Response(body, media_type=content_type)
+
+
 async def _sweep_forever(gateway: Gateway) -> None:
     while True:
         await asyncio.sleep(gateway.settings.sweep_interval_s)
@@ -301,7 +338,14 @@ async def _sweep_forever(gateway: Gateway) -> None:
 def _log_state_changes(record: TaskRecord) -> None:
     event = record.events[-1]
     if event.at_ns == record.updated_ns:
-        log.info("task %s on %s: %s %s", record.id, record.robot, event.state, event.reason)
+        log.info(
+            "task %s on %s: %s %s",
+            record.id,
+            record.robot,
+            event.state,
+            event.reason,
+            extra=log_ids(record.robot, record.id),
+        )
 
 
 def create_app(
@@ -310,10 +354,25 @@ def create_app(
     *,
     registry: TaskRegistry | None = None,
     clock: Callable[[], int] = time.time_ns,
+    security: SecuritySettings | None = None,
+    db: str | Path | None = None,
+    metrics: GatewayMetrics | None = None,
 ) -> FastAPI:
     """The gateway app on ``bus``. ``registry`` defaults to an in-memory one built from
-    ``settings``; pass another (e.g. backed by a store) to keep tasks elsewhere."""
+    ``settings``; pass another to keep tasks elsewhere.
+
+    ``security`` defaults to :meth:`SecuritySettings.from_sources` on the environment, which
+    raises :class:`~services.gateway.security.SecurityConfigError` when no API key is
+    configured and auth is not explicitly off (``PROMPTSERVO_AUTH=off``): pass
+    ``SecuritySettings.disabled()`` for local use and tests. ``db``: an SQLite file (or
+    ``":memory:"``) to keep tasks in, read back at once; None keeps them in memory only.
+    ``metrics`` defaults to a fresh :class:`GatewayMetrics` (its own registry).
+    """
     settings = settings or GatewaySettings()
+    if security is None:
+        security = SecuritySettings.from_sources()
+    if metrics is None:
+        metrics = GatewayMetrics(instance=str(getattr(bus, "instance", "gateway")))
     if registry is None:
         registry = TaskRegistry(
             ack_timeout_s=settings.ack_timeout_s,
@@ -323,11 +382,29 @@ def create_app(
             clock=clock,
         )
     registry.add_listener(_log_state_changes)
-    gateway = Gateway(bus, registry, settings, clock)
+    registry.add_listener(metrics.on_task)
+    metrics.watch_active(lambda: len(registry.active_tasks()))
+    store = to_cancel = None
+    if db is not None:
+        store = TaskStore(
+            db,
+            max_tasks=settings.max_tasks,
+            max_history=settings.max_history,
+            on_error=lambda exc: metrics.store_errors.inc(),
+        )
+        try:
+            registry.add_listener(store.save)
+            to_cancel = _restore(registry, store, metrics)
+        except BaseException:
+            store.close()
+            raise
+    gateway = Gateway(bus, registry, settings, clock, metrics=metrics, store=store)
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         bus.start(registry.apply_status)
+        for record in to_cancel or ():  # tasks the restart ended, or whose cancel was pending
+            bus.send_task(record.to_spec("cancel"))
         sweeper = asyncio.create_task(_sweep_forever(gateway))
         try:
             yield
@@ -336,6 +413,8 @@ def create_app(
             with contextlib.suppress(asyncio.CancelledError):
                 await sweeper
             bus.close()
+            if store is not None:
+                await asyncio.to_thread(store.close)
 
     app = FastAPI(
         title="promptservo gateway",
@@ -345,6 +424,8 @@ def create_app(
     )
     app.state.gateway = gateway
     app.include_router(router)
+    app.include_router(segment_router)  # POST /v1/segment
+    app.include_router(dashboard_router)  # GET /, /static/*, /v1/robots/{robot}/stream
 
     async def not_found(request: Request, exc: Exception) -> JSONResponse:
         return JSONResponse({"detail": str(exc)}, status_code=status.HTTP_404_NOT_FOUND)
@@ -354,4 +435,81 @@ def create_app(
 
     app.add_exception_handler(UnknownTaskError, not_found)
     app.add_exception_handler(RobotBusyError, conflict)
+    _guard(app, security, metrics)
+    log.info("gateway security: %s", security.describe())
     return app
+
+
+def _restore(registry: TaskRegistry, store: TaskStore, metrics: GatewayMetrics) -> list[TaskRecord]:
+    """Read the stored tasks back into ``registry``; the ones to cancel on the bus."""
+    records = store.load(limit=registry.max_tasks)
+    to_cancel = registry.restore(records)
+    metrics.tasks_restored.inc(len(records))
+    if records:
+        active = len(registry.active_tasks())
+        failed = sum(1 for r in to_cancel if r.terminal)
+        log.info(
+            "restored %d task(s) from %s: %d still active (followed while their servo reports), "
+            "%d failed by the restart",
+            len(records),
+            store.path,
+            active,
+            failed,
+        )
+    return to_cancel
+
+
+_AUTH_RESPONSES: dict[str, dict[str, Any]] = {
+    "401": {
+        "description": "No API key, or a wrong one",
+        "content": {"application/json": {"schema": {"$ref": "#/components/schemas/ErrorMessage"}}},
+    },
+    "429": {
+        "description": "Over the per-key rate limit; retry after `Retry-After` seconds",
+        "content": {"application/json": {"schema": {"$ref": "#/components/schemas/ErrorMessage"}}},
+    },
+}
+
+
+def _guard(app: FastAPI, security: SecuritySettings, metrics: GatewayMetrics) -> None:
+    """The middleware stack (innermost first: security, CORS, metrics) and the OpenAPI
+    description of the API key, so ``/docs`` can send it ("Authorize")."""
+    app.add_middleware(SecurityMiddleware, settings=security, on_reject=metrics.on_reject)
+    if security.cors_origins:
+        app.add_middleware(
+            CORSMiddleware,
+            allow_origins=list(security.cors_origins),
+            allow_methods=["GET", "POST", "DELETE", "OPTIONS"],
+            allow_headers=["Authorization", "Content-Type"],
+            expose_headers=["Location", "Retry-After"],
+            max_age=600,
+        )
+    app.add_middleware(MetricsMiddleware, metrics=metrics, routes=lambda: app.router.routes)
+
+    plain_openapi = app.openapi
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is not None:
+            return app.openapi_schema
+        schema = plain_openapi()
+        if security.auth:
+            components = schema.setdefault("components", {})
+            components.setdefault("securitySchemes", {})["apiKey"] = {
+                "type": "http",
+                "scheme": "bearer",
+                "description": "An API key of this gateway (GET also accepts ?token=KEY)",
+            }
+            components.setdefault("schemas", {}).setdefault(
+                "ErrorMessage", ErrorMessage.model_json_schema()
+            )
+            for path, operations in schema.get("paths", {}).items():
+                if not is_protected(path):
+                    continue
+                for operation in operations.values():
+                    operation.setdefault("security", [{"apiKey": []}])
+                    for code, response in _AUTH_RESPONSES.items():
+                        operation.setdefault("responses", {}).setdefault(code, response)
+        app.openapi_schema = schema
+        return schema
+
+    app.openapi = openapi  # type: ignore[method-assign]

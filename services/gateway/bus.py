@@ -1,7 +1,10 @@
 """What the gateway needs from the bus, as a protocol, with an in-memory implementation.
 
 The app (:func:`services.gateway.app.create_app`) talks only to a :class:`GatewayBus`: it sends
-TaskSpecs, reads the robots and services seen, and is handed every TaskStatus. The Zenoh
+TaskSpecs, reads the robots and services seen, and is handed every TaskStatus; for the dashboard
+it watches one robot's camera, mask and constraints (:meth:`GatewayBus.watch`,
+:meth:`GatewayBus.live_view`), and it asks a segmenter instance for one-off segmentations
+(:meth:`GatewayBus.segment`, failing with a :class:`SegmentError` that says why). The Zenoh
 implementation is :class:`services.gateway.zenoh_bus.ZenohGatewayBus`; :class:`InMemoryBus`
 stands in for it in unit tests and records what the app sent.
 
@@ -13,21 +16,39 @@ with the same task id as one), or until it has been tried for ``give_up_s``.
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
-from services.bus.messages import JointState, TaskSpec, TaskStatus
+from services.bus.messages import (
+    CameraFrame,
+    Constraints,
+    JointState,
+    MaskFrame,
+    SegmentReply,
+    SegmentRequest,
+    TaskSpec,
+    TaskStatus,
+    decode,
+    encode,
+)
 from services.gateway.settings import DEFAULT_WATCHED_SERVICES
 
 __all__ = [
     "BusHealth",
     "GatewayBus",
     "InMemoryBus",
+    "LiveView",
     "Outbox",
     "RobotSighting",
+    "SegmentError",
+    "SegmentHandler",
+    "SegmentRefused",
+    "SegmentTimeout",
+    "SegmentUnavailable",
     "StatusHandler",
 ]
 
@@ -52,6 +73,40 @@ class BusHealth:
 
     ok: bool
     detail: str
+
+
+@dataclass(frozen=True)
+class LiveView:
+    """The newest camera frame, mask and constraints of one watched robot, each with the
+    gateway's receive time (``time.time_ns()``), so a viewer can drop what went stale."""
+
+    camera: CameraFrame | None = None
+    camera_ns: int = 0
+    mask: MaskFrame | None = None
+    mask_ns: int = 0
+    constraints: Constraints | None = None
+    constraints_ns: int = 0
+
+    @property
+    def revision(self) -> tuple[int, int, int]:
+        """Changes whenever any of the three is replaced (the receive times only grow)."""
+        return (self.camera_ns, self.mask_ns, self.constraints_ns)
+
+
+class SegmentError(RuntimeError):
+    """A one-off segmentation that produced no mask; the subclass says why."""
+
+
+class SegmentTimeout(SegmentError):
+    """The segmenter instance did not answer within the timeout (busy, or gone)."""
+
+
+class SegmentRefused(SegmentError):
+    """The segmenter answered with an error (its message is this exception's)."""
+
+
+class SegmentUnavailable(SegmentError):
+    """Nobody serves the instance's segmentation key (e.g. it runs a build without it)."""
 
 
 @runtime_checkable
@@ -81,6 +136,29 @@ class GatewayBus(Protocol):
         ...
 
     def health(self) -> BusHealth: ...
+
+    def watch(self, robot: str) -> None:
+        """Start receiving ``robot``'s camera frames, masks and constraints (reference-counted:
+        each call needs one :meth:`unwatch`). Nothing is received for unwatched robots, so a
+        gateway with no dashboard open costs the robots' camera links nothing."""
+        ...
+
+    def unwatch(self, robot: str) -> None:
+        """Undo one :meth:`watch`; the last one stops receiving and forgets the robot's view."""
+        ...
+
+    def live_view(self, robot: str) -> LiveView:
+        """The newest of what :meth:`watch` receives for ``robot`` (empty when unwatched)."""
+        ...
+
+    def segment(self, request: SegmentRequest, instance: str, timeout_s: float) -> SegmentReply:
+        """Ask segmenter ``instance`` for ``request``'s mask and wait for it, at most
+        ``timeout_s``. Blocks: call it from a worker thread. Raises a :class:`SegmentError`."""
+        ...
+
+
+SegmentHandler = Callable[[SegmentRequest], SegmentReply]
+"""What :class:`InMemoryBus` calls in place of a segmenter instance."""
 
 
 @dataclass
@@ -165,7 +243,10 @@ class InMemoryBus:
     """A :class:`GatewayBus` held in memory: tests drive it and read what the app sent.
 
     ``see_joints`` plays a robot, ``set_instances`` a service's liveliness, ``emit_status`` a
-    servo; ``sent`` lists every TaskSpec the app asked to deliver, in order.
+    servo; ``sent`` lists every TaskSpec the app asked to deliver, in order. ``see_live`` plays
+    the camera, segmenter and composer streams (kept whether watched or not; ``watchers``
+    counts the app's watches), ``serve_segment`` a segmenter instance's one-off segmentation.
+    Segmentation requests and replies go through the wire encoding, as they would on Zenoh.
     """
 
     def __init__(
@@ -183,6 +264,12 @@ class InMemoryBus:
         self.started = False
         self.closed = False
         self.healthy = True
+        self._live: dict[str, LiveView] = {}
+        self.watchers: dict[str, int] = {}
+        """Open :meth:`watch` calls by robot (robots with none are absent)."""
+        self._segmenters: dict[str, SegmentHandler] = {}
+        self.segment_requests: list[tuple[str, SegmentRequest]] = []
+        """``(instance, request)`` of every :meth:`segment` call, in order."""
 
     def start(self, on_status: StatusHandler) -> None:
         if self.started:
@@ -212,7 +299,69 @@ class InMemoryBus:
             return BusHealth(False, "in-memory bus is closed" if self.closed else "marked down")
         return BusHealth(True, "in-memory bus")
 
+    def watch(self, robot: str) -> None:
+        with self._lock:
+            self.watchers[robot] = self.watchers.get(robot, 0) + 1
+
+    def unwatch(self, robot: str) -> None:
+        with self._lock:
+            left = self.watchers.get(robot, 0) - 1
+            if left < 0:
+                raise RuntimeError(f"unwatch({robot!r}) without a matching watch")
+            if left:
+                self.watchers[robot] = left
+            else:
+                del self.watchers[robot]
+
+    def live_view(self, robot: str) -> LiveView:
+        with self._lock:
+            return self._live.get(robot, LiveView())
+
+    def segment(self, request: SegmentRequest, instance: str, timeout_s: float) -> SegmentReply:
+        if timeout_s <= 0:
+            raise ValueError(f"timeout_s must be > 0, got {timeout_s}")
+        wire = decode(encode(request), SegmentRequest)
+        with self._lock:
+            self.segment_requests.append((instance, wire))
+            handler = self._segmenters.get(instance)
+        if handler is None:
+            raise SegmentTimeout(
+                f"segmenter {instance} did not answer within {timeout_s:g} s (in-memory bus: "
+                "no handler registered with serve_segment)"
+            )
+        try:
+            reply = handler(wire)
+        except SegmentError:
+            raise
+        except Exception as exc:
+            raise SegmentRefused(f"segmenter {instance}: {type(exc).__name__}: {exc}") from None
+        return decode(encode(reply), SegmentReply)
+
     # ---------------------------------------------------------------------------- test side
+
+    def see_live(
+        self, msg: CameraFrame | MaskFrame | Constraints, received_ns: int | None = None
+    ) -> None:
+        """As if ``msg`` had just arrived on its robot's camera, mask or constraints key."""
+        at = self._clock() if received_ns is None else received_ns
+        slot = {CameraFrame: "camera", MaskFrame: "mask", Constraints: "constraints"}.get(type(msg))
+        if slot is None:
+            raise TypeError(f"see_live takes a CameraFrame, MaskFrame or Constraints, not {msg!r}")
+        with self._lock:
+            old = self._live.get(msg.robot, LiveView())
+            self._live[msg.robot] = dataclasses.replace(
+                old, **{slot: msg, f"{slot}_ns": max(at, getattr(old, f"{slot}_ns") + 1)}
+            )
+
+    def serve_segment(self, instance: str, handler: SegmentHandler | None) -> None:
+        """Play segmenter ``instance``: ``handler`` answers its requests (raise to refuse;
+        None removes it). Also sets the segmenter liveliness to the instances with a handler."""
+        with self._lock:
+            if handler is None:
+                self._segmenters.pop(instance, None)
+            else:
+                self._segmenters[instance] = handler
+            self._services["segmenter"] = tuple(sorted(self._segmenters))
 
     def see_joints(self, joints: JointState, received_ns: int | None = None) -> None:
         """As if ``joints`` had just arrived (or at ``received_ns``)."""

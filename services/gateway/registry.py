@@ -20,6 +20,20 @@ Rules (the servo is the authority on a task's progress; the gateway only fills s
 
 Listeners (:meth:`TaskRegistry.add_listener`) see every new revision, for a persistent store
 or a live view.
+
+After a gateway restart, :meth:`TaskRegistry.restore` reloads the stored tasks and reconciles
+the ones that were active when the gateway stopped (the servo keeps running a task on its own;
+only the gateway's view of it was interrupted):
+
+* a task no servo had acknowledged yet fails at once ("the gateway restarted before a servo
+  acknowledged the task"), and a cancel is sent for it, in case a servo got it late; it is not
+  sent again, since its client may long have given up on it (submit it again);
+* an acknowledged task stays active and holds its robot: if its servo still reports on it, the
+  gateway simply keeps following it; if no TaskStatus arrives within ``ack_timeout_s`` of the
+  restart, it fails ("the gateway restarted while the task was servoing, and no servo has
+  reported on it since") and a cancel is sent;
+* a task whose cancel was still unconfirmed gets its cancel sent again, with a fresh
+  ``ack_timeout_s`` to confirm.
 """
 
 from __future__ import annotations
@@ -113,7 +127,11 @@ class TaskRecord:
     acknowledged_ns: int | None = None
     """When the first TaskStatus arrived (None: no servo has picked the task up yet)."""
     last_status_ns: int | None = None
+    """When this gateway last heard from the servo (None again after a restart, until it
+    reports)."""
     cancel_requested_ns: int | None = None
+    restored_ns: int | None = None
+    """When a gateway restart reloaded this task while it was active (None: never)."""
     events: tuple[TaskEvent, ...] = ()
     revision: int = 0
 
@@ -355,6 +373,68 @@ class TaskRegistry:
         self._notify(listeners, [new])
         return CancelOutcome(new, kind)
 
+    def restore(self, records: Iterable[TaskRecord]) -> list[TaskRecord]:
+        """Load stored ``records`` (oldest first) into this empty registry after a restart and
+        reconcile the active ones (module docstring). Returns the tasks whose servo must be
+        told to cancel them (the failed ones and those with a cancel still pending).
+
+        Listeners see the records this changed (not the ones loaded as they were).
+        """
+        now = self._clock()
+        changed: list[TaskRecord] = []
+        to_cancel: list[TaskRecord] = []
+        with self._lock:
+            if self._tasks:
+                raise RuntimeError("TaskRegistry.restore needs an empty registry")
+            for record in records:
+                self._tasks.pop(record.id, None)
+                self._tasks[record.id] = record
+            for record in list(self._tasks.values()):
+                if record.terminal:
+                    continue
+                older = self._active.get(record.robot)
+                if older is not None:  # two active tasks on one robot: only the newest can run
+                    failed = self._replace(
+                        self._tasks[older],
+                        now,
+                        state="failed",
+                        reason=(
+                            f"the gateway restarted and found a newer active task {record.id} "
+                            "on the same robot"
+                        ),
+                        finished_ns=now,
+                    )
+                    changed.append(failed)
+                    to_cancel.append(failed)
+                self._active[record.robot] = record.id
+                new = self._reconcile(record, now)
+                changed.append(new)
+                if new.terminal or new.cancel_requested_ns is not None:
+                    to_cancel.append(new)
+            self._evict()
+            listeners = list(self._listeners)
+        self._notify(listeners, changed)
+        return to_cancel
+
+    def _reconcile(self, record: TaskRecord, now: int) -> TaskRecord:
+        """A task that was active when the gateway stopped (caller holds the lock)."""
+        if record.acknowledged_ns is None and record.cancel_requested_ns is None:
+            return self._replace(
+                record,
+                now,
+                state="failed",
+                reason=(
+                    "the gateway restarted before a servo acknowledged the task; it was not "
+                    "sent again (submit it again)"
+                ),
+                finished_ns=now,
+                restored_ns=now,
+            )
+        note = "the gateway restarted; waiting for the servo to report on the task again"
+        if record.cancel_requested_ns is not None:
+            note = "the gateway restarted; the cancel was sent again"
+        return self._replace(record, now, reason=note, restored_ns=now, last_status_ns=None)
+
     def expire(self) -> list[TaskRecord]:
         """Apply the timeouts (module docstring); the tasks this ended, for the caller to tell
         the servo (a servo that got the task late must not run it)."""
@@ -379,7 +459,8 @@ class TaskRegistry:
     def _timeout_reason(self, record: TaskRecord, now: int) -> str | None:
         ack_s = self.ack_timeout_ns / 1e9
         if record.cancel_requested_ns is not None:
-            if now - record.cancel_requested_ns > self.ack_timeout_ns:
+            asked = max(record.cancel_requested_ns, record.restored_ns or 0)
+            if now - asked > self.ack_timeout_ns:
                 return (
                     f"the servo did not confirm the cancel within {ack_s:g} s; recorded as "
                     "cancelled by the gateway"
@@ -390,6 +471,14 @@ class TaskRegistry:
                 return (
                     f"no servo acknowledged the task within {ack_s:g} s: is a servo for robot "
                     f"{record.robot!r} running? (GET /v1/services lists the live ones)"
+                )
+            return None
+        if record.restored_ns is not None and record.last_status_ns is None:
+            if now - record.restored_ns > self.ack_timeout_ns:
+                return (
+                    f"the gateway restarted while the task was {record.state}, and no servo has "
+                    f"reported on it in the {ack_s:g} s since: the servo may have stopped or "
+                    "finished it meanwhile"
                 )
             return None
         last = record.last_status_ns or record.acknowledged_ns

@@ -15,8 +15,10 @@ from services.bus import keys
 
 __all__ = [
     "DEFAULT_CONSTRAINTS",
+    "DEFAULT_DB",
     "DEFAULT_REQUIRED_SERVICES",
     "DEFAULT_WATCHED_SERVICES",
+    "ENV_DB",
     "MAX_PROMPT_LENGTH",
     "GatewaySettings",
 ]
@@ -39,6 +41,11 @@ DEFAULT_WATCHED_SERVICES: Final[tuple[str, ...]] = (
     "gateway",
 )
 """Services listed by ``GET /v1/services`` (each gets a liveliness watcher)."""
+
+
+ENV_DB: Final = "PROMPTSERVO_DB"
+DEFAULT_DB: Final = "runs/gateway.sqlite3"
+"""Where the gateway keeps its tasks (:mod:`services.gateway.store`) unless told otherwise."""
 
 
 def _positive(value: float, name: str, *, zero_ok: bool = False) -> float:

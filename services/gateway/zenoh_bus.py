@@ -12,12 +12,18 @@ On :meth:`ZenohGatewayBus.start` it declares, on one session:
 * a delivery thread that publishes pending TaskSpecs on ``promptservo/robots/<robot>/task``
   until acknowledged (:class:`~services.gateway.bus.Outbox`).
 
+While a robot is watched (the dashboard's stream), ring subscribers of one on its ``camera``,
+``mask`` and ``constraints`` keys; they are read, and their messages decoded, only when a
+viewer asks for the :meth:`~ZenohGatewayBus.live_view`, so decoding runs at the viewer's rate
+and not the camera's. One-off segmentation is a query on ``promptservo/segment/<instance>``.
+
 No work happens in Zenoh callbacks: each subscriber is read by its own thread.
 """
 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import logging
 import threading
 import time
@@ -27,7 +33,20 @@ from typing import Any
 import zenoh
 
 from services.bus import keys
-from services.bus.messages import ContractError, FrameCounter, JointState, TaskSpec, TaskStatus
+from services.bus.messages import (
+    CameraFrame,
+    Constraints,
+    ContractError,
+    FrameCounter,
+    JointState,
+    MaskFrame,
+    SegmentReply,
+    SegmentRequest,
+    TaskSpec,
+    TaskStatus,
+    decode,
+    encode,
+)
 from services.bus.runtime import (
     FifoSubscriber,
     LatestSubscriber,
@@ -37,7 +56,16 @@ from services.bus.runtime import (
     publish,
 )
 from services.bus.session import BusSettings, open_session
-from services.gateway.bus import BusHealth, Outbox, RobotSighting, StatusHandler
+from services.gateway.bus import (
+    BusHealth,
+    LiveView,
+    Outbox,
+    RobotSighting,
+    SegmentRefused,
+    SegmentTimeout,
+    SegmentUnavailable,
+    StatusHandler,
+)
 from services.gateway.settings import DEFAULT_WATCHED_SERVICES
 
 __all__ = ["SERVICE_NAME", "ZenohGatewayBus"]
@@ -45,6 +73,45 @@ __all__ = ["SERVICE_NAME", "ZenohGatewayBus"]
 log = logging.getLogger("promptservo.gateway")
 
 SERVICE_NAME = "gateway"
+
+_ZENOH_TIMEOUT = "Timeout"
+"""The error reply Zenoh itself sends when a query times out (a Responder's errors always read
+``<ExceptionType>: <message>``)."""
+_EARLY_END = 0.5
+"""A segmentation query that ends with no reply before this fraction of its timeout found no
+queryable at all (Zenoh finalises such a query at once), rather than a slow one."""
+
+
+class _Watched:
+    """One watched robot: its three ring subscribers, the views read so far, and how many
+    watchers hold it."""
+
+    def __init__(self, session: zenoh.Session, robot: str) -> None:
+        self.count = 0
+        self.lock = threading.Lock()
+        self.view = LiveView()
+        self.camera = LatestSubscriber(session, keys.camera_key(robot), CameraFrame)
+        self.mask = LatestSubscriber(session, keys.mask_key(robot), MaskFrame)
+        self.constraints = LatestSubscriber(session, keys.constraints_key(robot), Constraints)
+
+    def read(self, now_ns: int) -> LiveView:
+        with self.lock:
+            view = self.view
+            for name in ("camera", "mask", "constraints"):
+                sub: LatestSubscriber[Any] = getattr(self, name)
+                newest = None
+                while (msg := sub.try_recv()) is not None:
+                    newest = msg
+                if newest is not None:
+                    at = max(now_ns, getattr(view, f"{name}_ns") + 1)
+                    view = dataclasses.replace(view, **{name: newest, f"{name}_ns": at})
+            self.view = view
+            return view
+
+    def close(self) -> None:
+        for sub in (self.camera, self.mask, self.constraints):
+            with contextlib.suppress(Exception):
+                sub.close()
 
 
 class ZenohGatewayBus:
@@ -85,6 +152,8 @@ class ZenohGatewayBus:
         self._delivery: threading.Thread | None = None
         self._closed = False
         self._frames = FrameCounter()
+        self._watched: dict[str, _Watched] = {}
+        self._watch_lock = threading.Lock()
         self.published = 0
         """TaskSpec puts so far (re-publications included)."""
 
@@ -135,7 +204,9 @@ class ZenohGatewayBus:
             with contextlib.suppress(zenoh.ZError):
                 self._token.undeclare()
             self._token = None
-        for closable in (self._status_sub, self._joints_sub, *self._watchers.values()):
+        with self._watch_lock:
+            watched, self._watched = list(self._watched.values()), {}
+        for closable in (self._status_sub, self._joints_sub, *self._watchers.values(), *watched):
             if closable is not None:
                 with contextlib.suppress(Exception):
                     closable.close()
@@ -165,6 +236,68 @@ class ZenohGatewayBus:
         if self._delivery is not None and not self._delivery.is_alive():
             return BusHealth(False, "the task delivery thread stopped; see the gateway log")
         return BusHealth(True, f"{self._describe}, instance {self.instance}")
+
+    def watch(self, robot: str) -> None:
+        keys.validate_id(robot)
+        with self._watch_lock:
+            if self._closed:
+                raise RuntimeError("the gateway bus is closed")
+            entry = self._watched.get(robot)
+            if entry is None:
+                entry = self._watched[robot] = _Watched(self.session, robot)
+                log.info("watching %s's camera, mask and constraints", robot)
+            entry.count += 1
+
+    def unwatch(self, robot: str) -> None:
+        with self._watch_lock:
+            entry = self._watched.get(robot)
+            if entry is None:
+                return  # closed meanwhile, or never watched
+            entry.count -= 1
+            if entry.count > 0:
+                return
+            del self._watched[robot]
+        entry.close()
+        log.info("stopped watching %s", robot)
+
+    def live_view(self, robot: str) -> LiveView:
+        with self._watch_lock:
+            entry = self._watched.get(robot)
+        return entry.read(self._clock()) if entry is not None else LiveView()
+
+    def segment(self, request: SegmentRequest, instance: str, timeout_s: float) -> SegmentReply:
+        if timeout_s <= 0:
+            raise ValueError(f"timeout_s must be > 0, got {timeout_s}")
+        key = keys.segment_key(instance)
+        payload = encode(request.replace(frame_id=self._frames()))
+        t0 = time.monotonic()
+        try:
+            replies = self.session.get(
+                key, payload=payload, target=zenoh.QueryTarget.BEST_MATCHING, timeout=timeout_s
+            )
+            for reply in replies:
+                if reply.ok is not None:
+                    try:
+                        return decode(reply.ok.payload, SegmentReply)
+                    except ContractError as exc:
+                        why = f"segmenter {instance} sent a reply this gateway cannot read: {exc}"
+                        raise SegmentRefused(why) from None
+                if reply.err is not None:
+                    why = reply.err.payload.to_string()
+                    if why == _ZENOH_TIMEOUT:
+                        break
+                    raise SegmentRefused(f"segmenter {instance} refused: {why}")
+        except zenoh.ZError as exc:
+            raise SegmentUnavailable(f"could not query {key}: {exc}") from None
+        waited = time.monotonic() - t0
+        if waited < _EARLY_END * timeout_s:
+            raise SegmentUnavailable(
+                f"nothing answers on {key}, though segmenter {instance} is alive: it may run a "
+                "build without one-off segmentation; update it"
+            )
+        raise SegmentTimeout(
+            f"segmenter {instance} did not answer within {timeout_s:g} s (busy or gone?)"
+        )
 
     # ---------------------------------------------------------------------------- threads
 

@@ -3,9 +3,11 @@ machine, driven through its REST API with a plain HTTP client.
 
 1. picks the first grasp scene (``seed:0``, ``seed:1``, ...) that holds a yellow banana;
 2. starts ``promptservo up`` in the background (own process group; its log goes to
-   ``OUT/up.log``) and waits until the gateway reports every service live;
+   ``OUT/up.log``), which writes a fresh gateway API key to ``OUT/gateway-api-key``, and waits
+   until the gateway, asked with that key, reports every service live;
 3. ``POST /v1/tasks`` "grasp the yellow banana" with p2p + par and grasp, then follows
-   ``GET /v1/tasks/{id}`` to its end, printing each change of state;
+   ``GET /v1/tasks/{id}`` to its end, printing each change of state (every request carries
+   ``Authorization: Bearer <key>``; the tasks are kept in ``OUT/gateway.sqlite3``);
 4. prints the outcome, the simulator's verdict and where the run's video and error plot were
    written, and shuts everything down (SIGTERM, then SIGKILL after a grace period).
 
@@ -30,7 +32,9 @@ import urllib.request
 from pathlib import Path
 from typing import Any
 
-__all__ = ["DemoError", "find_scene", "main"]
+from services.launcher.up import API_KEY_FILE
+
+__all__ = ["DemoError", "find_scene", "main", "read_key"]
 
 PROMPT = "grasp the yellow banana"
 TERMINAL = ("succeeded", "failed", "cancelled")
@@ -57,10 +61,14 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def _http(method: str, url: str, body: Any = None, timeout: float = 5.0) -> tuple[int, Any]:
+def _http(
+    method: str, url: str, body: Any = None, timeout: float = 5.0, key: str | None = None
+) -> tuple[int, Any]:
     data = None if body is None else json.dumps(body).encode()
     req = urllib.request.Request(url, data=data, method=method)
     req.add_header("Accept", "application/json")
+    if key:
+        req.add_header("Authorization", f"Bearer {key}")
     if data is not None:
         req.add_header("Content-Type", "application/json")
     try:
@@ -91,7 +99,20 @@ def _tail(path: Path, n: int = 25) -> str:
     return "\n".join(f"    {line}" for line in lines)
 
 
-def _wait_ready(base: str, proc: subprocess.Popen[bytes], log: Path, timeout: float) -> None:
+def read_key(path: Path) -> str | None:
+    """The last key in a key file (``#`` lines skipped), or None while there is none."""
+    try:
+        lines = path.read_text(encoding="utf-8").splitlines()
+    except OSError:
+        return None
+    keys = [ln.strip() for ln in lines if ln.strip() and not ln.strip().startswith("#")]
+    return keys[-1] if keys else None
+
+
+def _wait_ready(
+    base: str, proc: subprocess.Popen[bytes], log: Path, timeout: float, key_file: Path
+) -> str:
+    """Wait until the system is up; the gateway's API key (read from ``key_file``)."""
     deadline = time.monotonic() + timeout
     last = "the gateway did not answer"
     while time.monotonic() < deadline:
@@ -100,18 +121,25 @@ def _wait_ready(base: str, proc: subprocess.Popen[bytes], log: Path, timeout: fl
                 f"`promptservo up` exited with status {proc.returncode} before the system was "
                 f"ready; the last lines of {log}:\n{_tail(log)}"
             )
+        key = read_key(key_file)
+        if key is None:
+            last = f"no API key in {key_file} yet"
+            time.sleep(0.2)
+            continue
         try:
-            code, body = _http("GET", f"{base}/v1/services", timeout=2.0)
+            code, body = _http("GET", f"{base}/v1/services", timeout=2.0, key=key)
         except (urllib.error.URLError, OSError, TimeoutError):
             code, body = 0, None
+        if code == 401:
+            last = f"the gateway refused the key in {key_file}: {body}"
         if code == 200 and isinstance(body, dict):
             live = {k for k, v in body.get("services", {}).items() if v}
             missing = sorted({"segmenter", "composer", "servo", "sim"} - live)
             robots = []
             if not missing:
-                _, robots = _http("GET", f"{base}/v1/robots", timeout=2.0)
+                _, robots = _http("GET", f"{base}/v1/robots", timeout=2.0, key=key)
                 if isinstance(robots, list) and any(r.get("connected") for r in robots):
-                    return
+                    return key
                 last = "no robot connected yet"
             else:
                 last = f"waiting for {', '.join(missing)}"
@@ -143,6 +171,8 @@ def run_demo(args: argparse.Namespace) -> int:
     gport = args.gateway_port or _free_port()
     base = f"http://127.0.0.1:{gport}"
     log = out / "up.log"
+    key_file = out / API_KEY_FILE
+    key_file.unlink(missing_ok=True)  # `up` writes a fresh one; never read a stale key
     cmd = [
         sys.executable,
         "-m",
@@ -158,6 +188,8 @@ def run_demo(args: argparse.Namespace) -> int:
         str(out),
         "--scene",
         scene,
+        "--gateway-db",
+        str(out / "gateway.sqlite3"),
     ]
     if args.oracle:
         cmd.append("--oracle")
@@ -170,10 +202,14 @@ def run_demo(args: argparse.Namespace) -> int:
             start_new_session=True,
         )  # fmt: skip
     try:
-        _wait_ready(base, proc, log, args.startup_timeout)
-        print(f"demo: all services live; REST API at {base} (docs: {base}/docs)", flush=True)
+        key = _wait_ready(base, proc, log, args.startup_timeout, key_file)
+        print(
+            f"demo: all services live; REST API at {base} (docs: {base}/docs); API key in "
+            f"{key_file}",
+            flush=True,
+        )
         body = {"prompt": PROMPT, "constraints": ["p2p", "par"], "grasp": True}
-        code, task = _http("POST", f"{base}/v1/tasks", body)
+        code, task = _http("POST", f"{base}/v1/tasks", body, key=key)
         if code != 202 or not isinstance(task, dict):
             raise DemoError(f"POST /v1/tasks answered {code}: {task}")
         tid = task["id"]
@@ -181,7 +217,7 @@ def run_demo(args: argparse.Namespace) -> int:
         deadline = time.monotonic() + args.task_timeout
         seen = None
         while True:
-            code, task = _http("GET", f"{base}/v1/tasks/{tid}")
+            code, task = _http("GET", f"{base}/v1/tasks/{tid}", key=key)
             if code != 200 or not isinstance(task, dict):
                 raise DemoError(f"GET /v1/tasks/{tid} answered {code}: {task}")
             now = (task["state"], task.get("reason", ""))
@@ -191,7 +227,7 @@ def run_demo(args: argparse.Namespace) -> int:
             if task["state"] in TERMINAL:
                 break
             if time.monotonic() > deadline:
-                _http("DELETE", f"{base}/v1/tasks/{tid}")
+                _http("DELETE", f"{base}/v1/tasks/{tid}", key=key)
                 raise DemoError(f"task {tid} did not end within {args.task_timeout:g} s")
             time.sleep(0.25)
         robot = task.get("robot") or "robot-0"

@@ -7,11 +7,17 @@ hosts works here). A service is ready when its liveliness token
 right process is checked); the gateway also when its HTTP port accepts. The first child that
 exits early or is not ready in time is named, with its last log lines. Then the supervisor
 streams their prefixed logs until Ctrl-C / SIGTERM or a child dies, and stops them all.
+
+The gateway is never started open by accident: unless ``--no-auth`` or ``--api-keys-file`` is
+given, ``up`` writes a fresh random API key to ``OUT/gateway-api-key`` (mode 0600) and starts
+the gateway with it; the demo client reads it from there. Its tasks go to ``--gateway-db``
+(default: the gateway's own default, ``runs/gateway.sqlite3``).
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import threading
 from collections.abc import Callable
@@ -19,9 +25,11 @@ from pathlib import Path
 
 from services.launcher.supervisor import ProcessSpec, StartupError, Supervisor, port_open
 
-__all__ = ["add_arguments", "build_specs", "run_up"]
+__all__ = ["API_KEY_FILE", "add_arguments", "build_specs", "gateway_key_file", "run_up"]
 
 LOOPBACK = "127.0.0.1"
+API_KEY_FILE = "gateway-api-key"
+"""Name of the generated key file in ``--out``."""
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -52,6 +60,23 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="gateway log level (warning: no access log lines in the stream)",
     )
     p.add_argument(
+        "--no-auth",
+        action="store_true",
+        help="start the gateway without API keys (this machine only; default: a generated key)",
+    )
+    p.add_argument(
+        "--api-keys-file",
+        default=None,
+        metavar="FILE",
+        help=f"the gateway's API keys (default: a fresh key written to OUT/{API_KEY_FILE})",
+    )
+    p.add_argument(
+        "--gateway-db",
+        default=None,
+        metavar="PATH",
+        help="the gateway's task database (default: its own, runs/gateway.sqlite3)",
+    )
+    p.add_argument(
         "--startup-timeout",
         type=float,
         default=120.0,
@@ -74,6 +99,33 @@ def _bus_flags(port: int) -> list[str]:
 
 LiveProbe = Callable[[str, str], bool]
 """``(service, instance) -> alive?``"""
+
+
+def gateway_key_file(args: argparse.Namespace) -> Path:
+    """Where the gateway's keys are: ``--api-keys-file``, else the generated ``OUT`` file."""
+    return Path(args.api_keys_file) if args.api_keys_file else Path(args.out) / API_KEY_FILE
+
+
+def write_new_key(path: Path) -> str:
+    """A fresh API key in ``path`` (owner-only permissions, replacing an older one)."""
+    from services.gateway.security import new_api_key
+
+    key = new_api_key()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w", encoding="utf-8") as f:
+        f.write(f"# API key of the gateway started by `promptservo up`\n{key}\n")
+    os.replace(tmp, path)
+    return key
+
+
+def _gateway_auth_flags(args: argparse.Namespace) -> list[str]:
+    if args.no_auth and args.api_keys_file:
+        raise ValueError("--no-auth and --api-keys-file contradict each other: drop one")
+    if args.no_auth:
+        return ["--no-auth"]
+    return ["--api-keys-file", str(gateway_key_file(args))]
 
 
 def build_specs(
@@ -156,6 +208,8 @@ def build_specs(
                     str(gport),
                     "--log-level",
                     args.gateway_log_level,
+                    *_gateway_auth_flags(args),
+                    *(["--db", args.gateway_db] if args.gateway_db else []),
                     *bus,
                 ],
                 ready=lambda: port_open(host, gport) and gw_live(),
@@ -172,6 +226,25 @@ def run_up(args: argparse.Namespace, stop: threading.Event | None = None) -> int
     if args.robots < 1 or args.segmenters < 1:
         print("promptservo up: --robots and --segmenters must be >= 1", file=sys.stderr)
         return 2
+    if args.no_auth and args.api_keys_file:
+        print("promptservo up: --no-auth and --api-keys-file: drop one", file=sys.stderr)
+        return 2
+    key_note = ""
+    if not args.no_gateway:
+        if args.no_auth:
+            key_note = "; gateway auth OFF (--no-auth)"
+        elif args.api_keys_file:
+            key_note = f"; gateway API keys from {args.api_keys_file}"
+        else:
+            path = gateway_key_file(args)
+            try:
+                write_new_key(path)
+            except OSError as exc:
+                print(f"promptservo up: cannot write the API key to {path}: {exc}", file=sys.stderr)
+                return 2
+            key_note = (
+                f'; gateway API key in {path} (curl -H "Authorization: Bearer $(tail -n1 {path})")'
+            )
     flag: ShutdownFlag | threading.Event = stop if stop is not None else install_signal_handlers()
     sup = Supervisor()
     watchers: dict[str, LivelinessWatcher] = {}
@@ -202,7 +275,7 @@ def run_up(args: argparse.Namespace, stop: threading.Event | None = None) -> int
             sup.start(spec)
         sup.wait_ready(args.startup_timeout, stop=flag)  # type: ignore[arg-type]
         where = (
-            f"; REST API at http://{args.gateway_host}:{args.gateway_port} (docs: /docs)"
+            f"; REST API at http://{args.gateway_host}:{args.gateway_port} (docs: /docs){key_note}"
             if not args.no_gateway
             else ""
         )

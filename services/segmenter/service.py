@@ -13,7 +13,10 @@ Bus wiring:
   ring of one, so a slow model always segments the freshest frame;
 * publishes ``promptservo/robots/<robot>/mask``; liveliness ``promptservo/alive/segmenter/<id>``;
 * answers ``promptservo/info/segmenter/<id>`` with the robots it serves and the tasks it knows,
-  which an instance started later adopts, so it can take its share of robots at once.
+  which an instance started later adopts, so it can take its share of robots at once;
+* answers ``promptservo/segment/<id>`` (:class:`~services.bus.messages.SegmentRequest`, the
+  gateway's ``POST /v1/segment``) with the mask of one uploaded image, from the responder's
+  own thread, sharing the model with the main loop under a lock (:func:`serve_segment`).
 
 ``--oracle`` replaces the model with the simulator's ground truth
 (:mod:`services.sim.oracle`), for debugging the pipeline and the controller only.
@@ -31,10 +34,12 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
+import zenoh
 
 from services.bus import keys
 from services.bus.messages import (
     CameraFrame,
+    ContractError,
     FrameCounter,
     MaskFrame,
     SegmentReply,
@@ -42,6 +47,14 @@ from services.bus.messages import (
     ServiceInfo,
     TaskSpec,
     TaskStatus,
+)
+from services.bus.observability import (
+    ObservabilitySettings,
+    ServiceMetrics,
+    add_observability_arguments,
+    configure_logging_from_args,
+    log_ids,
+    start_metrics,
 )
 from services.bus.runtime import (
     FifoSubscriber,
@@ -61,7 +74,17 @@ from services.bus.runtime import (
 )
 from services.bus.session import BusSettings, add_bus_arguments, open_session
 
-__all__ = ["SERVICE", "ActiveTasks", "add_arguments", "main", "owned_robots", "run", "serve"]
+__all__ = [
+    "SERVICE",
+    "ActiveTasks",
+    "SegmenterMetrics",
+    "add_arguments",
+    "main",
+    "owned_robots",
+    "run",
+    "serve",
+    "serve_segment",
+]
 
 SERVICE = "segmenter"
 log = logging.getLogger("promptservo.segmenter")
@@ -148,6 +171,40 @@ def owned_robots(robots: Sequence[str], instances: frozenset[str], me: str) -> l
     return [r for r in robots if rendezvous_owner(r, live) == me]
 
 
+BATCH_BUCKETS = (1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 64)
+
+
+class SegmenterMetrics:
+    """The segmenter's Prometheus metrics (listed in docs/architecture.md, "Metrics and logs")."""
+
+    def __init__(self, instance: str) -> None:
+        m = self.base = ServiceMetrics(SERVICE, instance)
+        self.frames_in = m.counter(
+            "promptservo_frames_in_total", "camera frames taken into a forward pass", ["robot"]
+        )
+        self.masks_out = m.counter("promptservo_masks_out_total", "masks published", ["robot"])
+        self.failures = m.counter(
+            "promptservo_segmentation_failures_total",
+            "forward passes that failed (their frames are dropped)",
+        )
+        self.batch_size = m.histogram(
+            "promptservo_segmentation_batch_size", "frames per forward pass", buckets=BATCH_BUCKETS
+        )
+        self.seconds = m.histogram(
+            "promptservo_segmentation_seconds", "wall time of one forward pass (one batch)"
+        )
+        self.latency = m.histogram(
+            "promptservo_mask_latency_seconds",
+            "camera frame stamp to its mask published (the wait for the model included)",
+        )
+        self.robots = m.gauge(
+            "promptservo_robots_assigned", "robots this instance segments (its rendezvous share)"
+        )
+        self.tasks = m.gauge(
+            "promptservo_active_tasks", "robots with an active task that this instance knows of"
+        )
+
+
 def model_predictor(checkpoint: str | None, device: str, batch_size: int) -> Predictor:
     """The CLIPUNetr model as a predictor (imports torch here, not at module import)."""
     from services.segmenter.inference import Segmenter, default_model_dir
@@ -189,6 +246,68 @@ def oracle_predictor(session: object, timeout: float = 2.0) -> Predictor:
     return predict
 
 
+def serialised(predictor: Predictor) -> Predictor:
+    """``predictor`` behind a lock: the main loop and the segment responder run in two threads
+    and a model (its text-embedding cache, a CUDA stream) is not safe to call from both."""
+    lock = threading.Lock()
+
+    def predict(frames: list[CameraFrame], prompts: list[str]) -> list[np.ndarray]:
+        with lock:
+            return predictor(frames, prompts)
+
+    return predict
+
+
+def answer_segment(
+    req: SegmentRequest, predictor: Predictor, instance: str, frame_id: int, *, oracle: bool
+) -> SegmentReply:
+    """The reply to one :class:`SegmentRequest`: the mask at the image's size, x 255."""
+    if oracle:
+        raise ContractError(
+            f"segmenter {instance} runs with --oracle (the simulator's ground truth of its own "
+            "frames): it cannot segment an uploaded image; ask a segmenter that runs a model"
+        )
+    t0 = time.perf_counter()
+    frame = CameraFrame(
+        robot=req.robot or "segment", frame_id=req.frame_id, stamp_ns=req.stamp_ns, image=req.image
+    )
+    (prob,) = predictor([frame], [req.prompt])
+    if prob.shape != req.image.shape[:2]:
+        raise ContractError(f"the model made a {prob.shape} map for a {req.image.shape} image")
+    return SegmentReply(
+        robot=req.robot,
+        frame_id=frame_id,
+        request_frame_id=req.frame_id,
+        prob=np.clip(np.rint(prob * 255.0), 0, 255).astype(np.uint8),
+        prompt=req.prompt,
+        segmenter=instance,
+        latency_ms=(time.perf_counter() - t0) * 1e3,
+        encoding=req.encoding,
+    )
+
+
+def serve_segment(
+    session: zenoh.Session,
+    instance: str,
+    predictor: Predictor,
+    *,
+    oracle: bool = False,
+    frame_ids: FrameCounter | None = None,
+) -> Responder:
+    """Answer one-off segmentation on ``promptservo/segment/<instance>``; close it to stop.
+
+    The :class:`Responder` works in its own thread (queries wait in its channel, never in a
+    Zenoh callback); pass a :func:`serialised` predictor when the main loop uses it too.
+    """
+    counter = frame_ids if frame_ids is not None else FrameCounter()
+
+    def answer(req: SegmentRequest | None) -> SegmentReply:
+        assert req is not None  # the Responder decodes a SegmentRequest or refuses the query
+        return answer_segment(req, predictor, instance, counter(), oracle=oracle)
+
+    return Responder(session, keys.segment_key(instance), SegmentRequest, answer)
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--instance", default=None, help="instance id (default: segmenter-HOST-PID)"
@@ -216,17 +335,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--log-level", default="INFO", help="logging level (INFO)")
     add_bus_arguments(parser)
+    add_observability_arguments(parser)
 
 
 def run(args: argparse.Namespace, stop: ShutdownFlag | threading.Event) -> int:
     settings = BusSettings.from_args(args)
     instance = args.instance or default_instance_id(SERVICE)
+    obs = ObservabilitySettings.from_args(args)
+    metrics = SegmenterMetrics(instance)
     session = open_session(settings)
     predictor = (
         oracle_predictor(session)
         if args.oracle
         else model_predictor(args.checkpoint, args.device, args.batch_size)
     )
+    predictor = serialised(predictor)  # shared with the segment responder's thread
     table = ActiveTasks()
     counter = FrameCounter()
     tasks = FifoSubscriber(session, keys.all_robots_key("task"), TaskSpec)
@@ -244,6 +367,8 @@ def run(args: argparse.Namespace, stop: ShutdownFlag | threading.Event) -> int:
     if adopted:
         log.info("adopted %d running task(s) from the live segmenters", adopted)
     owned: list[str] = []
+    metrics.robots.set_function(lambda: len(owned))  # read at scrape time
+    metrics.tasks.set_function(lambda: len(table.robots))
     started = time.time_ns()
 
     def describe(_: object) -> ServiceInfo:
@@ -260,11 +385,14 @@ def run(args: argparse.Namespace, stop: ShutdownFlag | threading.Event) -> int:
         )
 
     info = Responder(session, keys.info_key(SERVICE, instance), None, describe)
+    one_off = serve_segment(session, instance, predictor, oracle=args.oracle, frame_ids=counter)
     token = declare_liveliness(session, SERVICE, instance)
     mode = "oracle (simulator ground truth)" if args.oracle else f"model on {args.device}"
     log.info("segmenter %s up, %s (%s)", instance, mode, settings.describe())
     segmented = 0
+    exporter = None
     try:
+        exporter = start_metrics(metrics.base, obs)
         while not stop.is_set():
             while (spec := tasks.try_recv()) is not None:
                 table.on_task(spec)
@@ -281,9 +409,13 @@ def run(args: argparse.Namespace, stop: ShutdownFlag | threading.Event) -> int:
             for robot in list(cameras):
                 if robot not in owned:
                     cameras.pop(robot).close()
+                    log.info("%s: no longer segmented here", robot, extra=log_ids(robot))
             for robot in owned:
                 if robot not in cameras:
                     cameras[robot] = LatestSubscriber(session, keys.camera_key(robot), CameraFrame)
+                    if (act := table.get(robot)) is not None:
+                        log.info("%s task %s: segmenting %r", robot, act.task_id, act.prompt,
+                                 extra=log_ids(robot, act.task_id))  # fmt: skip
             frames: list[CameraFrame] = []
             prompts: list[str] = []
             tids: list[str] = []
@@ -297,12 +429,18 @@ def run(args: argparse.Namespace, stop: ShutdownFlag | threading.Event) -> int:
             if not frames:
                 stop.wait(0.002)
                 continue
+            for frame in frames:
+                metrics.frames_in.labels(frame.robot).inc()
+            metrics.batch_size.observe(len(frames))
+            t0 = time.perf_counter()
             try:
                 probs = predictor(frames, prompts)
             except Exception as exc:  # a refused oracle request, a CUDA error: log, go on
+                metrics.failures.inc()
                 log.warning("segmentation of %d frames failed: %s", len(frames), exc)
                 stop.wait(0.1)
                 continue
+            metrics.seconds.observe(time.perf_counter() - t0)
             done_ns = time.time_ns()
             for frame, prompt, tid, prob in zip(frames, prompts, tids, probs, strict=True):
                 pub = pubs.get(frame.robot)
@@ -324,10 +462,15 @@ def run(args: argparse.Namespace, stop: ShutdownFlag | threading.Event) -> int:
                     )
                 )
                 segmented += 1
+                metrics.masks_out.labels(frame.robot).inc()
+                metrics.latency.observe(max(0.0, (done_ns - frame.stamp_ns) / 1e9))
     finally:
         log.info("segmenter %s stopping after %d masks", instance, segmented)
+        if exporter is not None:
+            exporter.close()
         token.undeclare()
-        for closable in (tasks, statuses, watcher, info, *cameras.values(), *pubs.values()):
+        closables = (tasks, statuses, watcher, info, one_off, *cameras.values(), *pubs.values())
+        for closable in closables:
             closable.close()
         session.close()
     return 0
@@ -335,10 +478,8 @@ def run(args: argparse.Namespace, stop: ShutdownFlag | threading.Event) -> int:
 
 def serve(args: argparse.Namespace) -> int:
     """Entry point of ``promptservo segmenter``: logging, signals, run."""
-    logging.basicConfig(
-        level=getattr(logging, str(args.log_level).upper(), logging.INFO),
-        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
-    )
+    args.instance = args.instance or default_instance_id(SERVICE)
+    configure_logging_from_args(SERVICE, args.instance, args)
     return run(args, install_signal_handlers())
 
 

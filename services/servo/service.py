@@ -25,10 +25,19 @@ from collections.abc import Sequence
 
 from services.bus import keys
 from services.bus.messages import (
+    TERMINAL_STATES,
     Constraints,
     FrameCounter,
     JointState,
     TaskSpec,
+)
+from services.bus.observability import (
+    ObservabilitySettings,
+    ServiceMetrics,
+    add_observability_arguments,
+    configure_logging_from_args,
+    log_ids,
+    start_metrics,
 )
 from services.bus.runtime import (
     FifoSubscriber,
@@ -46,7 +55,7 @@ from services.bus.session import BusSettings, add_bus_arguments, open_session
 from services.servo.controller import ControllerConfig
 from services.servo.runner import Outputs, RunnerConfig, TaskRunner
 
-__all__ = ["SERVICE", "add_arguments", "main", "run", "serve"]
+__all__ = ["SERVICE", "ServoMetrics", "add_arguments", "main", "run", "serve"]
 
 SERVICE = "servo"
 log = logging.getLogger("promptservo.servo")
@@ -91,15 +100,106 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--tick", type=float, default=0.1, help="watchdog period (0.1 s)")
     parser.add_argument("--log-level", default="INFO", help="logging level (INFO)")
     add_bus_arguments(parser)
+    add_observability_arguments(parser)
+
+
+PERIOD_BUCKETS = (0.01, 0.025, 0.05, 0.1, 0.2, 0.3, 0.5, 0.75, 1.0, 1.5, 2.5, 5.0, 10.0)
+
+
+class ServoMetrics:
+    """The servo's Prometheus metrics (listed in docs/architecture.md, "Metrics and logs"),
+    fed from what the runners return, in the service thread."""
+
+    def __init__(self, instance: str, remember: int = 4096) -> None:
+        m = self.base = ServiceMetrics(SERVICE, instance)
+        self.constraints_in = m.counter(
+            "promptservo_constraints_in_total", "constraint messages received", ["robot"]
+        )
+        self.joints_in = m.counter(
+            "promptservo_joint_states_in_total", "joint states received", ["robot"]
+        )
+        self.tasks_in = m.counter(
+            "promptservo_task_messages_in_total",
+            "task specs received, by action (the gateway re-sends one until it is acknowledged)",
+            ["action"],
+        )
+        self.commands_out = m.counter(
+            "promptservo_commands_out_total",
+            "joint commands published, by kind: move (a controller step), hold, gripper",
+            ["robot", "kind"],
+        )
+        self.loop_period = m.histogram(
+            "promptservo_control_period_seconds",
+            "wall time between two controller steps of one task (1 / the loop rate)",
+            buckets=PERIOD_BUCKETS,
+        )
+        self.loop_rate = m.gauge(
+            "promptservo_control_rate_hz",
+            "controller steps per second of the robot's task, from its last period (0: idle)",
+            ["robot"],
+        )
+        self.outcomes = m.counter(
+            "promptservo_task_outcomes_total",
+            "tasks ended, by final state (each task once, however often its status is re-sent)",
+            ["state"],
+        )
+        for state in sorted(TERMINAL_STATES):
+            self.outcomes.labels(state)
+        self.active = m.gauge("promptservo_tasks_active", "robots with a task running")
+        self.watchdog_holds = m.counter(
+            "promptservo_watchdog_holds_total",
+            "times the watchdog held an arm still because its constraints went stale",
+            ["robot"],
+        )
+        self._last_step: dict[str, float] = {}
+        self._ended: dict[str, None] = {}
+        self._remember = remember
+
+    def on_outputs(self, robot: str, out: Outputs, active: int) -> None:
+        """Count what is about to be published for ``robot``; ``active`` tasks run now."""
+        now = time.monotonic()
+        for cmd in out.commands:
+            kind = "gripper" if cmd.gripper != "none" else "hold" if cmd.hold else "move"
+            self.commands_out.labels(robot, kind).inc()
+            if kind == "move":
+                last = self._last_step.get(robot)
+                if last is not None and now > last:
+                    self.loop_period.observe(now - last)
+                    self.loop_rate.labels(robot).set(1.0 / (now - last))
+                self._last_step[robot] = now
+        for status in out.statuses:
+            if not status.terminal:
+                continue
+            self._last_step.pop(robot, None)
+            self.loop_rate.labels(robot).set(0.0)
+            if status.task_id not in self._ended:
+                self._ended[status.task_id] = None
+                while len(self._ended) > self._remember:
+                    self._ended.pop(next(iter(self._ended)))
+                self.outcomes.labels(status.state).inc()
+        self.active.set(active)
+
+    def on_tick(self, robot: str, out: Outputs) -> None:
+        """A watchdog tick that holds the arm without ending the task is a stale-constraints
+        hold (a hold that ends the task is a failure, counted as its outcome)."""
+        if any(c.hold for c in out.commands) and not any(s.terminal for s in out.statuses):
+            self.watchdog_holds.labels(robot).inc()
 
 
 class _Shell:
     """Runners per robot and their publishers."""
 
-    def __init__(self, session: object, config: RunnerConfig, controller: ControllerConfig):
+    def __init__(
+        self,
+        session: object,
+        config: RunnerConfig,
+        controller: ControllerConfig,
+        metrics: ServoMetrics,
+    ):
         self.session = session
         self.config = config
         self.controller = controller
+        self.metrics = metrics
         self.counter = FrameCounter()
         self.runners: dict[str, TaskRunner] = {}
         self.pubs: dict[tuple[str, str], MessagePublisher] = {}
@@ -130,16 +230,24 @@ class _Shell:
                     )
                 except (TypeError, ValueError) as exc:
                     log.warning(
-                        "ignoring joint limits of %s from %s: %s", robot, info.instance, exc
+                        "ignoring joint limits of %s from %s: %s",
+                        robot,
+                        info.instance,
+                        exc,
+                        extra=log_ids(robot),
                     )
                     return
                 self.runner(robot).base_controller = cfg
                 log.info("%s joint limits from %s: %s .. %s", robot, info.instance,
-                         cfg.q_min, cfg.q_max)  # fmt: skip
+                         cfg.q_min, cfg.q_max, extra=log_ids(robot))  # fmt: skip
                 return
-        log.info("%s: no joint limits served; commands are not clamped", robot)
+        log.info(
+            "%s: no joint limits served; commands are not clamped", robot, extra=log_ids(robot)
+        )
 
     def publish(self, robot: str, out: Outputs) -> None:
+        active = sum(r.active is not None for r in self.runners.values())
+        self.metrics.on_outputs(robot, out, active)
         for cmd in out.commands:
             self._pub(robot, "command").put(cmd)
         for status in out.statuses:
@@ -151,6 +259,7 @@ class _Shell:
                 status.state,
                 f" - {status.reason}" if status.reason else "",
                 status.step,
+                extra=log_ids(robot, status.task_id),
             )
 
     def _pub(self, robot: str, topic: str) -> MessagePublisher:
@@ -163,6 +272,8 @@ class _Shell:
 def run(args: argparse.Namespace, stop: ShutdownFlag | threading.Event) -> int:
     settings = BusSettings.from_args(args)
     instance = args.instance or default_instance_id(SERVICE)
+    obs = ObservabilitySettings.from_args(args)
+    metrics = ServoMetrics(instance)
     config = RunnerConfig(
         stale_hold_s=args.stale_hold,
         stale_fail_s=args.stale_fail,
@@ -171,7 +282,7 @@ def run(args: argparse.Namespace, stop: ShutdownFlag | threading.Event) -> int:
     )
     controller = ControllerConfig(max_steps=args.max_steps)
     session = open_session(settings)
-    shell = _Shell(session, config, controller)
+    shell = _Shell(session, config, controller, metrics)
     tasks = FifoSubscriber(session, keys.all_robots_key("task"), TaskSpec)
     joints = FifoSubscriber(session, keys.all_robots_key("joints"), JointState, capacity=1024)
     constraints = FifoSubscriber(
@@ -187,30 +298,40 @@ def run(args: argparse.Namespace, stop: ShutdownFlag | threading.Event) -> int:
     token = declare_liveliness(session, SERVICE, instance)
     log.info("servo %s up (%s)", instance, settings.describe())
     next_tick = time.monotonic()
+    exporter = None
     try:
+        exporter = start_metrics(metrics.base, obs)
         while not stop.is_set():
             busy = False
             while (spec := tasks.try_recv()) is not None:
                 busy = True
-                log.info("%s task %s: %s %r", spec.robot, spec.task_id, spec.action, spec.prompt)
+                metrics.tasks_in.labels(spec.action).inc()
+                log.info("%s task %s: %s %r", spec.robot, spec.task_id, spec.action, spec.prompt,
+                         extra=log_ids(spec.robot, spec.task_id))  # fmt: skip
                 if spec.action == "start":
                     shell.learn_limits(spec.robot)
                 shell.publish(spec.robot, shell.runner(spec.robot).on_task(spec, time.time_ns()))
             while (js := joints.try_recv()) is not None:
                 busy = True
+                metrics.joints_in.labels(js.robot).inc()
                 shell.publish(js.robot, shell.runner(js.robot).on_joints(js, time.time_ns()))
             while (c := constraints.try_recv()) is not None:
                 busy = True
+                metrics.constraints_in.labels(c.robot).inc()
                 shell.publish(c.robot, shell.runner(c.robot).on_constraints(c, time.time_ns()))
             if time.monotonic() >= next_tick:
                 next_tick = time.monotonic() + args.tick
                 now = time.time_ns()
                 for robot, runner in list(shell.runners.items()):
-                    shell.publish(robot, runner.tick(now))
+                    out = runner.tick(now)
+                    metrics.on_tick(robot, out)
+                    shell.publish(robot, out)
             if not busy:
                 time.sleep(0.001)  # three channels, no joint wait: poll at 1 kHz when idle
     finally:
         log.info("servo %s stopping", instance)
+        if exporter is not None:
+            exporter.close()
         token.undeclare()
         for closable in (tasks, joints, constraints, info, *shell.pubs.values()):
             closable.close()
@@ -220,10 +341,8 @@ def run(args: argparse.Namespace, stop: ShutdownFlag | threading.Event) -> int:
 
 def serve(args: argparse.Namespace) -> int:
     """Entry point of ``promptservo servo``: logging, signals, run."""
-    logging.basicConfig(
-        level=getattr(logging, str(args.log_level).upper(), logging.INFO),
-        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
-    )
+    args.instance = args.instance or default_instance_id(SERVICE)
+    configure_logging_from_args(SERVICE, args.instance, args)
     return run(args, install_signal_handlers())
 
 

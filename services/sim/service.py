@@ -38,9 +38,26 @@ from services.bus.messages import (
     TaskSpec,
     TaskStatus,
 )
+from services.bus.observability import (
+    ObservabilitySettings,
+    ServiceMetrics,
+    add_observability_arguments,
+    configure_logging_from_args,
+    log_ids,
+    start_metrics,
+)
 from services.bus.session import BusSettings, add_bus_arguments
 
-__all__ = ["SERVICE", "add_arguments", "main", "robot_ids", "run", "scene_spec", "serve"]
+__all__ = [
+    "SERVICE",
+    "SimMetrics",
+    "add_arguments",
+    "main",
+    "robot_ids",
+    "run",
+    "scene_spec",
+    "serve",
+]
 
 SERVICE = "sim"
 log = logging.getLogger("promptservo.sim")
@@ -56,6 +73,56 @@ def scene_spec(scene: str, index: int) -> str:
     if scene.startswith("seed:") and scene[5:].isdigit():
         return f"seed:{int(scene[5:]) + index}"
     return scene
+
+
+STEP_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0)
+
+
+class SimMetrics:
+    """The sim's Prometheus metrics (listed in docs/architecture.md, "Metrics and logs")."""
+
+    def __init__(self, instance: str) -> None:
+        m = self.base = ServiceMetrics(SERVICE, instance)
+        self.frames_out = m.counter(
+            "promptservo_frames_out_total", "camera frames published", ["robot"]
+        )
+        self.joints_out = m.counter(
+            "promptservo_joint_states_out_total", "joint states published", ["robot"]
+        )
+        self.commands_in = m.counter(
+            "promptservo_commands_in_total",
+            "joint commands received and applied, by kind: move, hold, gripper",
+            ["robot", "kind"],
+        )
+        self.steps = m.counter(
+            "promptservo_physics_steps_total",
+            "commands that advanced the physics (one control period each; rate() is the "
+            "physics step rate)",
+            ["robot"],
+        )
+        self.sim_seconds = m.counter(
+            "promptservo_sim_seconds_total", "simulated time advanced", ["robot"]
+        )
+        self.step_seconds = m.histogram(
+            "promptservo_physics_step_seconds",
+            "wall time to simulate one command's control period",
+            buckets=STEP_BUCKETS,
+        )
+        self.outcomes = m.counter(
+            "promptservo_grasp_outcomes_total",
+            "tasks the sim judged at their end, by result: success or the failure code",
+            ["result"],
+        )
+        self.outcomes.labels("success")
+
+    def on_command(self, cmd: JointCommand, sim_s: float, wall_s: float) -> None:
+        """One applied command that advanced the physics by ``sim_s`` in ``wall_s``."""
+        kind = "gripper" if cmd.gripper != "none" else "hold" if cmd.hold else "move"
+        self.commands_in.labels(cmd.robot, kind).inc()
+        if sim_s > 0:
+            self.steps.labels(cmd.robot).inc()
+            self.sim_seconds.labels(cmd.robot).inc(sim_s)
+            self.step_seconds.observe(wall_s)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -99,6 +166,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-video", action="store_true", help="write plots and reports only")
     parser.add_argument("--log-level", default="INFO", help="logging level (INFO)")
     add_bus_arguments(parser)
+    add_observability_arguments(parser)
 
 
 def run(args: argparse.Namespace, stop: threading.Event) -> int:
@@ -126,6 +194,8 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
         raise SystemExit("sim: --rate must be > 0 Hz")
     settings = BusSettings.from_args(args)
     instance = args.instance or default_instance_id(SERVICE)
+    obs = ObservabilitySettings.from_args(args)
+    metrics = SimMetrics(instance)
     out = Path(args.out)
     config = LoopConfig(control_period=args.control_period, noise_sigma=args.noise)
     robots: dict[str, SimRobot] = {}
@@ -136,7 +206,7 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
         except SceneError as exc:
             raise SystemExit(f"sim: {rid}: {exc}") from None
         robots[rid] = SimRobot(rid, gscene, config, out, video=not args.no_video)
-        log.info("%s: scene %s: %s", rid, gscene.source, gscene.describe())
+        log.info("%s: scene %s: %s", rid, gscene.source, gscene.describe(), extra=log_ids(rid))
 
     session = open_session(settings)
     counter = FrameCounter()
@@ -212,10 +282,14 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
             else:
                 frame, js = None, robot.joint_state(fid, now)
         joints[rid].put(js)
+        metrics.joints_out.labels(rid).inc()
         if frame is not None:
             cams[rid].put(frame)
+            metrics.frames_out.labels(rid).inc()
 
+    exporter = None
     try:
+        exporter = start_metrics(metrics.base, obs)
         while not stop.is_set():
             busy = False
             while (spec := tasks.try_recv()) is not None:
@@ -226,14 +300,16 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
                 seen_tasks[spec.task_id] = None
                 if robot.run is not None and robot.run.state not in TERMINAL_STATES:
                     log.info("%s: task %s while %s runs: left to the servo", spec.robot,
-                             spec.task_id, robot.run.task_id)  # fmt: skip
+                             spec.task_id, robot.run.task_id,
+                             extra=log_ids(spec.robot, spec.task_id))  # fmt: skip
                     continue
                 with lock:
                     note = robot.begin_task(
                         spec.task_id, spec.prompt, spec.grasp, tuple(spec.constraints)
                     )
                 last_cmd[spec.robot] = 0
-                log.info("%s task %s %r: %s", spec.robot, spec.task_id, spec.prompt, note)
+                log.info("%s task %s %r: %s", spec.robot, spec.task_id, spec.prompt, note,
+                         extra=log_ids(spec.robot, spec.task_id))  # fmt: skip
                 publish(spec.robot, camera=True)
             # every queued command first, then one frame per robot that moved: a frame published
             # between two queued commands would show a state older than the second one
@@ -244,9 +320,12 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
                 if robot is None:
                     continue
                 with lock:
+                    sim_t0, wall_t0 = robot.physics.time, time.perf_counter()
                     note = robot.apply(cmd)
+                    sim_s = robot.physics.time - sim_t0
+                    metrics.on_command(cmd, sim_s, time.perf_counter() - wall_t0)
                 if note:
-                    log.info("%s: %s", cmd.robot, note)
+                    log.info("%s: %s", cmd.robot, note, extra=log_ids(cmd.robot, cmd.task_id))
                 last_cmd[cmd.robot] = time.time_ns()
                 moved[cmd.robot] = None
             for rid in moved:
@@ -259,7 +338,8 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
                         with lock:
                             robot.on_mask(mask)
                     except Exception:
-                        log.exception("%s: recording a mask failed", mask.robot)
+                        log.exception("%s: recording a mask failed", mask.robot,
+                                      extra=log_ids(mask.robot, mask.task_id))  # fmt: skip
             while (st := statuses.try_recv()) is not None:
                 robot = robots.get(st.robot)
                 if robot is None:
@@ -268,14 +348,19 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
                     with lock:
                         report = robot.on_status(st)
                 except Exception:  # a recording failure must not stop the robot
-                    log.exception("%s: recording task %s failed", st.robot, st.task_id)
+                    log.exception("%s: recording task %s failed", st.robot, st.task_id,
+                                  extra=log_ids(st.robot, st.task_id))  # fmt: skip
                     robot.run = None
                     continue
                 if report is not None:
+                    metrics.outcomes.labels(
+                        "success" if report["success"] else str(report.get("failure") or "unknown")
+                    ).inc()
                     verdict = "success" if report["success"] else f"failed ({report['failure']})"
                     where = ", ".join(f"{k} {v}" for k, v in report["files"].items())
                     log.info("%s task %s: %s: %s; %s", st.robot, st.task_id, verdict,
-                             report["reason"], where or "no files")  # fmt: skip
+                             report["reason"], where or "no files",
+                             extra=log_ids(st.robot, st.task_id))  # fmt: skip
             now = time.time_ns()
             for rid, robot in robots.items():
                 if now < next_due[rid]:
@@ -287,6 +372,8 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
                 stop.wait(0.001)
     finally:
         log.info("sim %s stopping", instance)
+        if exporter is not None:
+            exporter.close()
         token.undeclare()
         for robot in robots.values():
             if robot.run is not None:
@@ -294,7 +381,8 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
                     with lock:
                         robot.finish(None)
                 except Exception:
-                    log.exception("%s: closing the recording failed", robot.robot)
+                    log.exception("%s: closing the recording failed", robot.robot,
+                                  extra=log_ids(robot.robot))  # fmt: skip
         for closable in (commands, tasks, statuses, masks, info, *responders):
             closable.close()
         for pub in (*cams.values(), *joints.values()):
@@ -305,12 +393,10 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
 
 def serve(args: argparse.Namespace) -> int:
     """Entry point of ``promptservo sim``: logging, signals, run."""
-    from services.bus.runtime import install_signal_handlers
+    from services.bus.runtime import default_instance_id, install_signal_handlers
 
-    logging.basicConfig(
-        level=getattr(logging, str(args.log_level).upper(), logging.INFO),
-        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
-    )
+    args.instance = args.instance or default_instance_id(SERVICE)
+    configure_logging_from_args(SERVICE, args.instance, args)
     return run(args, install_signal_handlers())  # type: ignore[arg-type]
 
 

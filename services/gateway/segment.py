@@ -1,0 +1,382 @@
+"""``POST /v1/segment``: one image and a prompt in, the segmenter's mask PNG out.
+
+The gateway does no segmentation itself (it never imports torch): it reads the upload, checks
+it is a PNG or JPEG of sane size, picks a live segmenter instance from the liveliness tokens and
+asks it over the bus (:meth:`~services.gateway.bus.GatewayBus.segment`, a query on
+``promptservo/segment/<instance>``). The answer is the probability map x 255 as an 8-bit gray
+PNG of the input's size.
+
+Two upload forms, because both are what clients reach for: ``multipart/form-data`` with an
+``image`` file part and a ``prompt`` text part (a browser form, ``curl -F``), or the image
+bytes as the raw body (``Content-Type: image/png`` or ``image/jpeg``, ``curl --data-binary``)
+with ``?prompt=``. The multipart body is parsed here (:func:`parse_form_data`), so the gateway
+needs no extra dependency for it.
+
+The image size is read from the PNG or JPEG header before anything is decoded, so a small
+file that claims a huge image (a decompression bomb) is refused without allocating it.
+"""
+
+from __future__ import annotations
+
+import random
+import struct
+from dataclasses import dataclass
+from email.message import Message as EmailMessage
+from typing import Annotated, Any, Final
+
+import numpy as np
+from fastapi import APIRouter, HTTPException, Query, Request, Response, status
+from fastapi.exceptions import RequestValidationError
+from starlette.concurrency import run_in_threadpool
+
+from services.bus.messages import ContractError, SegmentRequest, encode_png
+from services.gateway.bus import (
+    GatewayBus,
+    SegmentError,
+    SegmentRefused,
+    SegmentTimeout,
+    SegmentUnavailable,
+)
+from services.gateway.settings import MAX_PROMPT_LENGTH
+
+__all__ = [
+    "DEFAULT_TIMEOUT_S",
+    "MAX_PIXELS",
+    "FormPart",
+    "ImageError",
+    "decode_image",
+    "image_size",
+    "parse_form_data",
+    "router",
+    "segment_image",
+]
+
+SEGMENTER: Final = "segmenter"
+DEFAULT_TIMEOUT_S: Final = 10.0
+"""How long the gateway waits for the segmenter (a cold GPU model can take a few seconds)."""
+MAX_TIMEOUT_S: Final = 60.0
+MAX_PIXELS: Final = 25_000_000
+"""Largest image accepted (5000 x 5000): the segmenter works at a few hundred pixels anyway,
+and the mask comes back at the input size."""
+MAX_UPLOAD_BYTES: Final = 64 * 1024 * 1024
+"""A last guard; the API middleware's ``--max-body-bytes`` (8 MiB by default) is the real one."""
+RETRY_AFTER_S: Final = 2
+
+PNG_SIGNATURE: Final = b"\x89PNG\r\n\x1a\n"
+_JPEG_SOF: Final = frozenset({*range(0xC0, 0xD0)} - {0xC4, 0xC8, 0xCC})
+"""Start-of-frame markers (baseline, progressive, lossless...); C4, C8, CC are not frames."""
+_RAW_TYPES: Final = ("image/png", "image/jpeg", "application/octet-stream")
+
+
+class ImageError(ValueError):
+    """The upload is not an image this endpoint reads (its message says what to send)."""
+
+
+# ------------------------------------------------------------------------------------ pure
+
+
+def image_size(data: bytes) -> tuple[str, int, int]:
+    """``(format, width, height)`` from a PNG or JPEG header, without decoding the pixels."""
+    if data.startswith(PNG_SIGNATURE):
+        if len(data) < 24 or data[12:16] != b"IHDR":
+            raise ImageError("the PNG is truncated or has no IHDR header")
+        width, height = struct.unpack(">II", data[16:24])
+        return "png", int(width), int(height)
+    if data.startswith(b"\xff\xd8"):
+        i = 2
+        while i + 4 <= len(data):
+            if data[i] != 0xFF:
+                raise ImageError(f"the JPEG is malformed (no marker at byte {i})")
+            marker = data[i + 1]
+            if marker == 0xFF:  # fill byte
+                i += 1
+                continue
+            if marker in (0x01, *range(0xD0, 0xD9)):  # markers without a length
+                i += 2
+                continue
+            (length,) = struct.unpack(">H", data[i + 2 : i + 4])
+            if marker in _JPEG_SOF:
+                if i + 9 > len(data):
+                    break
+                height, width = struct.unpack(">HH", data[i + 5 : i + 9])
+                return "jpeg", int(width), int(height)
+            if marker == 0xDA or length < 2:  # scan data before any frame header
+                break
+            i += 2 + length
+        raise ImageError("the JPEG is truncated or has no frame header")
+    head = data[:8].hex(" ") if data else "nothing"
+    raise ImageError(
+        f"the upload is not a PNG or JPEG image (it starts with {head}); send a .png or .jpg"
+    )
+
+
+def decode_image(data: bytes, *, max_pixels: int = MAX_PIXELS) -> np.ndarray:
+    """PNG or JPEG bytes -> uint8 RGB (H, W, 3); gray and alpha become RGB, EXIF rotation is
+    applied (so the mask matches the picture as it is shown). ``ImageError`` when unreadable."""
+    if not data:
+        raise ImageError("the image is empty (0 bytes)")
+    fmt, width, height = image_size(data)
+    if width < 1 or height < 1:
+        raise ImageError(f"the {fmt.upper()} header says {width}x{height} pixels")
+    if width * height > max_pixels:
+        raise ImageError(
+            f"the image is {width}x{height} pixels; at most {max_pixels:,} pixels are accepted "
+            "(scale it down: the segmenter works at a few hundred pixels anyway)"
+        )
+    import cv2
+
+    bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise ImageError(f"the {fmt.upper()} image ({len(data)} bytes) could not be decoded")
+    return np.ascontiguousarray(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
+
+
+@dataclass(frozen=True)
+class FormPart:
+    """One part of a ``multipart/form-data`` body."""
+
+    name: str
+    data: bytes
+    filename: str | None = None
+    content_type: str | None = None
+
+
+def _header(name: str, value: str) -> EmailMessage:
+    """A header in a message of its own, to read its parameters with RFC 2231 quoting."""
+    msg = EmailMessage()
+    msg[name] = value
+    return msg
+
+
+def parse_form_data(body: bytes, content_type: str) -> dict[str, FormPart]:
+    """The named parts of a ``multipart/form-data`` body (RFC 7578), byte-exact.
+
+    Parts are split on ``CRLF--boundary``, as the RFC defines the delimiter, so binary content
+    is never touched. A repeated name keeps its first part. ``ImageError`` if malformed.
+    """
+    boundary = _header("content-type", content_type).get_param("boundary")
+    if not isinstance(boundary, str) or not boundary:
+        raise ImageError("multipart/form-data without a boundary parameter in Content-Type")
+    delimiter = b"\r\n--" + boundary.encode("latin-1")
+    chunks = (b"\r\n" + body).split(delimiter)
+    if len(chunks) < 2:
+        raise ImageError("the multipart body does not contain its boundary")
+    parts: dict[str, FormPart] = {}
+    for chunk in chunks[1:]:
+        if chunk.startswith(b"--"):
+            break  # the close delimiter; what follows is the epilogue
+        line_end = chunk.find(b"\r\n")
+        if line_end < 0 or chunk[:line_end].strip(b" \t"):
+            raise ImageError("malformed multipart body: junk after a boundary")
+        head, sep, data = chunk[line_end + 2 :].partition(b"\r\n\r\n")
+        if not sep:
+            raise ImageError("malformed multipart body: a part has no blank line after headers")
+        headers: dict[str, str] = {}
+        for raw in head.split(b"\r\n"):
+            key, colon, value = raw.decode("utf-8", "replace").partition(":")
+            if colon:
+                headers[key.strip().lower()] = value.strip()
+        disposition = _header("content-disposition", headers.get("content-disposition", ""))
+        name = disposition.get_param("name", header="content-disposition")
+        if not isinstance(name, str):
+            continue  # a part without a name is not a form field
+        filename = disposition.get_param("filename", header="content-disposition")
+        parts.setdefault(
+            name,
+            FormPart(
+                name,
+                data,
+                filename if isinstance(filename, str) else None,
+                headers.get("content-type"),
+            ),
+        )
+    else:
+        raise ImageError("the multipart body is truncated (no closing boundary)")
+    return parts
+
+
+def check_prompt(prompt: str | None) -> str:
+    """The prompt stripped; ``ValueError`` with what to send when empty or too long."""
+    text = (prompt or "").strip()
+    if not text:
+        raise ValueError("prompt is empty: say what to segment, e.g. 'the yellow banana'")
+    if len(text) > MAX_PROMPT_LENGTH:
+        raise ValueError(
+            f"prompt has {len(text)} characters; at most {MAX_PROMPT_LENGTH} are accepted"
+        )
+    return text
+
+
+def segment_image(
+    bus: GatewayBus, image: np.ndarray, prompt: str, instance: str, timeout_s: float
+) -> tuple[bytes, dict[str, str]]:
+    """Ask ``instance`` for the mask of ``image``: its PNG and the response headers.
+
+    Blocking (run it in a worker thread). A segmenter whose mask is not the image's size is
+    refused (``SegmentRefused``): the promise to the client is a mask it can lay over its image.
+    """
+    req = SegmentRequest(frame_id=0, image=image, prompt=prompt, encoding="png")
+    reply = bus.segment(req, instance, timeout_s)
+    h, w = image.shape[:2]
+    if reply.prob.shape != (h, w):
+        raise SegmentRefused(
+            f"segmenter {instance} answered a {reply.prob.shape[1]}x{reply.prob.shape[0]} mask "
+            f"for a {w}x{h} image"
+        )
+    headers = {
+        "X-Segmenter": reply.segmenter,
+        "X-Segment-Latency-Ms": f"{reply.latency_ms:.1f}",
+        "X-Mask-Size": f"{w}x{h}",
+    }
+    return encode_png(reply.prob), headers
+
+
+# ------------------------------------------------------------------------------------ HTTP
+
+
+def _invalid(kind: str, loc: tuple[str, ...], msg: str) -> RequestValidationError:
+    return RequestValidationError([{"type": kind, "loc": loc, "msg": msg, "input": None}])
+
+
+async def _read_upload(request: Request, query_prompt: str | None) -> tuple[bytes, str | None]:
+    """``(image bytes, prompt)`` from a multipart or raw upload; 422/415 when neither fits."""
+    ctype = request.headers.get("content-type", "")
+    media = ctype.split(";", 1)[0].strip().lower()
+    if media not in ("multipart/form-data", *_RAW_TYPES):
+        raise HTTPException(
+            status.HTTP_415_UNSUPPORTED_MEDIA_TYPE,
+            detail=(
+                f"Content-Type {media or 'missing'} is not accepted: send multipart/form-data "
+                "with an 'image' file and a 'prompt' field, or the PNG/JPEG bytes as the body "
+                "(Content-Type image/png or image/jpeg) with ?prompt="
+            ),
+        )
+    body = await request.body()
+    if len(body) > MAX_UPLOAD_BYTES:
+        raise HTTPException(
+            status.HTTP_413_REQUEST_ENTITY_TOO_LARGE,
+            detail=f"the upload is {len(body):,} bytes; at most {MAX_UPLOAD_BYTES:,} are accepted",
+        )
+    if media != "multipart/form-data":
+        return body, query_prompt
+    try:
+        parts = parse_form_data(body, ctype)
+    except ImageError as exc:
+        raise _invalid("multipart_invalid", ("body",), str(exc)) from None
+    image = parts.get("image")
+    if image is None:
+        named = ", ".join(sorted(parts)) or "none"
+        raise _invalid(
+            "image_missing",
+            ("body", "image"),
+            f"the form has no 'image' part (parts: {named}); send the file as image=@FILE",
+        )
+    prompt = parts["prompt"].data.decode("utf-8", "replace") if "prompt" in parts else None
+    return image.data, prompt if prompt is not None else query_prompt
+
+
+_REQUEST_BODY: Final[dict[str, Any]] = {
+    "required": True,
+    "description": (
+        "Either a form with an `image` file (PNG or JPEG) and a `prompt` field, or the image "
+        "bytes as the whole body with the prompt in `?prompt=`."
+    ),
+    "content": {
+        "multipart/form-data": {
+            "schema": {
+                "type": "object",
+                "required": ["image", "prompt"],
+                "properties": {
+                    "image": {
+                        "type": "string",
+                        "format": "binary",
+                        "description": "PNG or JPEG, at most 25 Mpx",
+                    },
+                    "prompt": {
+                        "type": "string",
+                        "minLength": 1,
+                        "maxLength": MAX_PROMPT_LENGTH,
+                        "description": "What to segment, e.g. 'the yellow banana'",
+                    },
+                },
+            }
+        },
+        "image/png": {"schema": {"type": "string", "format": "binary"}},
+        "image/jpeg": {"schema": {"type": "string", "format": "binary"}},
+    },
+}
+
+router = APIRouter()
+
+
+@router.post(
+    "/v1/segment",
+    tags=["segment"],
+    summary="Segment one image",
+    response_class=Response,
+    responses={
+        200: {
+            "content": {"image/png": {"schema": {"type": "string", "format": "binary"}}},
+            "description": (
+                "The mask: 8-bit gray PNG of the input's size, probability x 255. Headers "
+                "X-Segmenter (instance), X-Segment-Latency-Ms, X-Mask-Size (WxH)."
+            ),
+        },
+        415: {"description": "Neither multipart/form-data nor a PNG/JPEG body"},
+        422: {"description": "Unreadable image, or empty or over-long prompt"},
+        502: {"description": "The segmenter refused the request or answered wrongly"},
+        503: {"description": "No segmenter instance is live (or none serves segmentation)"},
+        504: {"description": "The segmenter did not answer in time"},
+    },
+    openapi_extra={"requestBody": _REQUEST_BODY},
+)
+async def segment(
+    request: Request,
+    prompt: Annotated[
+        str | None,
+        Query(description="The prompt, for a raw-body upload (a form's `prompt` field wins)."),
+    ] = None,
+    timeout_s: Annotated[
+        float,
+        Query(gt=0, le=MAX_TIMEOUT_S, description="Seconds to wait for the segmenter."),
+    ] = DEFAULT_TIMEOUT_S,
+) -> Response:
+    """Upload an image and a prompt; get the mask PNG (probability x 255, the image's size),
+    computed by a live segmenter instance over the bus.
+
+    ```
+    curl -H "Authorization: Bearer $KEY" -F image=@scene.png -F prompt="the red marker" \\
+         -o mask.png http://127.0.0.1:8000/v1/segment
+    ```
+    """
+    data, raw_prompt = await _read_upload(request, prompt)
+    try:
+        text = check_prompt(raw_prompt)
+    except ValueError as exc:
+        raise _invalid("prompt_invalid", ("body", "prompt"), str(exc)) from None
+    try:
+        image = await run_in_threadpool(decode_image, data)
+    except ImageError as exc:
+        raise _invalid("image_invalid", ("body", "image"), str(exc)) from None
+    bus: GatewayBus = request.app.state.gateway.bus
+    live = list(bus.live_services().get(SEGMENTER, ()))
+    if not live:
+        raise HTTPException(
+            status.HTTP_503_SERVICE_UNAVAILABLE,
+            detail="no live segmenter instance: start one (`promptservo segmenter`) and retry",
+            headers={"Retry-After": str(RETRY_AFTER_S)},
+        )
+    instance = random.choice(live)  # spreads the load; any live instance serves any request
+    try:
+        png, headers = await run_in_threadpool(segment_image, bus, image, text, instance, timeout_s)
+    except SegmentTimeout as exc:
+        raise HTTPException(status.HTTP_504_GATEWAY_TIMEOUT, detail=str(exc)) from None
+    except SegmentUnavailable as exc:
+        raise HTTPException(
+            status.HTTP_503_SERVICE_UNAVAILABLE,
+            detail=str(exc),
+            headers={"Retry-After": str(RETRY_AFTER_S)},
+        ) from None
+    except (SegmentError, ContractError) as exc:
+        raise HTTPException(status.HTTP_502_BAD_GATEWAY, detail=str(exc)) from None
+    return Response(png, media_type="image/png", headers=headers)

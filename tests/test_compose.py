@@ -1,0 +1,958 @@
+"""deploy/: the Dockerfiles and compose files checked against the code, and the compose topology
+run as local processes.
+
+Docker cannot run in the test environment (``make compose-test`` runs the real stack where it
+can), so this module checks what Docker would otherwise find out:
+
+* statically: every service builds from its own Dockerfile, whose entrypoint and the compose
+  ``command:`` resolve to a real ``promptservo`` subcommand that the real CLI parser accepts
+  with every flag given; every environment variable is one the code reads; ports, health checks,
+  volumes, secrets and ``depends_on`` agree; each service imports with only its pyproject extra
+  installed (torch and the other extras' packages blocked by a meta-path hook); the GPU overlay
+  changes nothing but the device;
+* dynamically: the compose file's own commands, translated (the ``router`` hostname to
+  127.0.0.1, container ports to free ports, volume and secret paths to a temporary folder), are
+  started as local processes next to a real Zenoh router, each service again with only its extra
+  importable; each compose health check must pass; ``deploy/drive_task.py`` (what
+  ``make compose-test`` runs) drives one task through the gateway with an API key to success;
+  SIGTERM stops every process with status 0.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import functools
+import importlib.metadata as md
+import importlib.util
+import io
+import json
+import re
+import secrets
+import shlex
+import shutil
+import socket
+import subprocess
+import sys
+import time
+import tomllib
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path, PurePosixPath
+from typing import Any
+from urllib.parse import urlsplit, urlunsplit
+
+import pytest
+import yaml
+from packaging.requirements import Requirement
+from packaging.utils import canonicalize_name
+
+from services.cli import build_parser
+from services.launcher.supervisor import ProcessSpec, StartupError, Supervisor, port_open
+
+pytestmark = pytest.mark.timeout(180)
+
+ROOT = Path(__file__).resolve().parents[1]
+DEPLOY = ROOT / "deploy"
+COMPOSE = DEPLOY / "docker-compose.yml"
+GPU_OVERLAY = DEPLOY / "docker-compose.gpu.yml"
+PY = sys.executable
+SERVICES = ("segmenter", "composer", "servo", "sim", "gateway")
+BUS_SERVICES = ("segmenter", "composer", "servo", "sim")
+ROUTER_HOST, ROUTER_PORT = "router", 7447
+METRICS_PORT = 9100
+ENTRYPOINT = ["python", "-m", "services"]
+HEALTHCHECK_BIN = "/usr/local/bin/promptservo-healthcheck"
+RESTART_POLICIES = ("always", "unless-stopped", "on-failure")
+SUBCOMMAND = {s: [s] for s in SERVICES} | {"sim": ["sim", "serve"]}
+# Environment the Python runtime or pip reads, not the code.
+RUNTIME_ENV = re.compile(r"^(PATH|PYTHON[A-Z_]*|PIP_[A-Z_]+)$")
+
+
+# ------------------------------------------------------------------------- compose files
+
+
+_VAR = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)(?:(:?[-?])([^}]*))?\}")
+
+
+def interpolate(value: Any, env: Mapping[str, str]) -> Any:
+    """Compose's ``${VAR}``, ``${VAR:-default}``, ``${VAR-default}``, ``${VAR:?error}``."""
+    if isinstance(value, dict):
+        return {k: interpolate(v, env) for k, v in value.items()}
+    if isinstance(value, list):
+        return [interpolate(v, env) for v in value]
+    if not isinstance(value, str):
+        return value
+
+    def sub(m: re.Match[str]) -> str:
+        name, op, arg = m.group(1), m.group(2), m.group(3) or ""
+        got = env.get(name)
+        if op in (":-", ":?") and not got or op in ("-", "?") and got is None:
+            if op.endswith("?"):
+                raise ValueError(f"${{{name}}} is required: {arg}")
+            return arg
+        return got or ""
+
+    return _VAR.sub(sub, value).replace("$$", "$")
+
+
+def merge(base: Any, over: Any) -> Any:
+    """Compose's override rule for what these files use: maps merge, everything else replaces."""
+    if isinstance(base, dict) and isinstance(over, dict):
+        out = dict(base)
+        for k, v in over.items():
+            out[k] = merge(base[k], v) if k in base else v
+        return out
+    return over
+
+
+def load_compose(*files: Path, env: Mapping[str, str] | None = None) -> dict[str, Any]:
+    """The compose model of ``files`` (later ones override), interpolated, ``x-`` keys dropped."""
+    model: dict[str, Any] = {}
+    for f in files:
+        raw = yaml.safe_load(f.read_text())
+        assert isinstance(raw, dict), f"{f} is not a YAML mapping"
+        model = merge(model, {k: v for k, v in raw.items() if not str(k).startswith("x-")})
+    return interpolate(model, env or {})
+
+
+@functools.cache
+def compose() -> dict[str, Any]:
+    return load_compose(COMPOSE)
+
+
+def service(name: str) -> dict[str, Any]:
+    return compose()["services"][name]
+
+
+def environment(svc: Mapping[str, Any]) -> dict[str, str]:
+    env = svc.get("environment") or {}
+    if isinstance(env, list):
+        env = dict(e.split("=", 1) if "=" in e else (e, "") for e in env)
+    return {str(k): str(v) for k, v in env.items()}
+
+
+def volume_mounts(svc: Mapping[str, Any]) -> dict[str, str]:
+    """Container path -> named volume (short syntax ``name:/path[:mode]``)."""
+    out = {}
+    for v in svc.get("volumes") or []:
+        source, target, *_ = v.split(":")
+        out[target] = source
+    return out
+
+
+def published(svc: Mapping[str, Any]) -> list[tuple[str, int, int]]:
+    """``(host address, host port, container port)`` of each ``ports`` entry."""
+    out = []
+    for p in svc.get("ports") or []:
+        parts = str(p).split(":")
+        assert len(parts) == 3, f"publish {p!r} with an explicit host address (ADDR:PORT:PORT)"
+        out.append((parts[0], int(parts[1]), int(parts[2].split("/")[0])))
+    return out
+
+
+def health_test(svc: Mapping[str, Any]) -> list[str]:
+    test = (svc.get("healthcheck") or {}).get("test")
+    assert isinstance(test, list) and test[:1] == ["CMD"], f"healthcheck.test {test!r}: use CMD"
+    return [str(t) for t in test[1:]]
+
+
+def health_url(svc: Mapping[str, Any]) -> Any:
+    test = health_test(svc)
+    assert test[:2] == ["python", HEALTHCHECK_BIN], test
+    assert len(test) == 3, test
+    return urlsplit(test[2])
+
+
+# ------------------------------------------------------------------------- Dockerfiles
+
+
+@dataclass
+class Dockerfile:
+    """The instructions of a Dockerfile that these tests look at (one build stage at a time)."""
+
+    path: Path
+    instructions: list[tuple[str, str]]
+    args: dict[str, str] = field(default_factory=dict)
+
+    @classmethod
+    def read(cls, path: Path) -> Dockerfile:
+        lines: list[str] = []
+        pending = ""
+        for line in path.read_text().splitlines():
+            if line.lstrip().startswith("#"):  # Docker drops comment lines, even mid-instruction
+                continue
+            if line.rstrip().endswith("\\"):
+                pending += line.rstrip()[:-1] + " "
+                continue
+            lines.append(pending + line)
+            pending = ""
+        out = []
+        for line in lines:
+            if line.strip():
+                keyword, _, rest = line.strip().partition(" ")
+                out.append((keyword.upper(), rest.strip()))
+        args = {}
+        for kw, rest in out:
+            if kw == "ARG" and "=" in rest:
+                k, v = rest.split("=", 1)
+                args.setdefault(k, v)
+        return cls(path, out, args)
+
+    def all(self, keyword: str) -> list[str]:
+        return [rest for kw, rest in self.instructions if kw == keyword]
+
+    def final(self, keyword: str) -> list[str]:
+        """The ``keyword`` instructions of the last stage (the image that runs)."""
+        starts = [i for i, (kw, _) in enumerate(self.instructions) if kw == "FROM"]
+        return [rest for kw, rest in self.instructions[starts[-1] :] if kw == keyword]
+
+    def resolve(self, text: str) -> str:
+        return re.sub(r"\$\{(\w+)\}", lambda m: self.args.get(m.group(1), m.group(0)), text)
+
+    def base_image(self) -> str:
+        return self.resolve(self.all("FROM")[-1].split()[0])
+
+    def exec_form(self, keyword: str) -> list[str]:
+        (text,) = self.final(keyword)[-1:]
+        value = json.loads(text)
+        assert isinstance(value, list), f"{self.path}: {keyword} must use the JSON (exec) form"
+        return [str(v) for v in value]
+
+    def env(self) -> dict[str, str]:
+        out: dict[str, str] = {}
+        for rest in self.final("ENV"):
+            for item in shlex.split(rest):
+                k, _, v = item.partition("=")
+                out[k] = v
+        return out
+
+    def copies(self) -> dict[str, str]:
+        """Container path -> repository path of each ``COPY`` from the build context."""
+        out = {}
+        for rest in self.final("COPY"):
+            words = [w for w in shlex.split(rest) if not w.startswith("--")]
+            if any(w.startswith("--from") for w in shlex.split(rest)):
+                continue
+            *sources, dest = words
+            for s in sources:
+                out[dest if len(sources) == 1 else f"{dest.rstrip('/')}/{Path(s).name}"] = s
+        return out
+
+    def context_sources(self) -> list[str]:
+        """Every path any stage copies from the build context."""
+        out = []
+        for rest in self.all("COPY"):
+            words = shlex.split(rest)
+            if any(w.startswith("--from") for w in words):
+                continue
+            out += [w for w in words if not w.startswith("--")][:-1]
+        return out
+
+
+def dockerfile(name: str) -> Dockerfile:
+    return Dockerfile.read(ROOT / "services" / name / "Dockerfile")
+
+
+def installed_extra(df: Dockerfile) -> str:
+    runs = " ".join(df.all("RUN"))
+    extras = re.findall(r"""["']?\.\[([a-z,]+)\]["']?""", runs)
+    assert len(extras) == 1, f"{df.path}: install exactly one extra, '.[<name>]' ({extras})"
+    return extras[0]
+
+
+def dockerignore_patterns() -> list[tuple[bool, re.Pattern[str]]]:
+    pats = []
+    for line in (ROOT / ".dockerignore").read_text().splitlines():
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        negate = line.startswith("!")
+        pat = line[1:] if negate else line
+        rx = ""
+        i = 0
+        while i < len(pat):
+            if pat.startswith("**/", i):
+                rx += "(?:.*/)?"
+                i += 3
+            elif pat.startswith("**", i):
+                rx += ".*"
+                i += 2
+            elif pat[i] == "*":
+                rx += "[^/]*"
+                i += 1
+            elif pat[i] == "?":
+                rx += "[^/]"
+                i += 1
+            else:
+                rx += re.escape(pat[i])
+                i += 1
+        pats.append((negate, re.compile(rx.strip("/") + "$")))
+    return pats
+
+
+def dockerignored(rel: str) -> bool:
+    """Whether ``.dockerignore`` keeps ``rel`` out of the build context (the last match wins; a
+    pattern also matches everything under a folder it matches)."""
+    parts = PurePosixPath(rel).parts
+    prefixes = ["/".join(parts[: i + 1]) for i in range(len(parts))]
+    excluded = False
+    for negate, rx in dockerignore_patterns():
+        if any(rx.match(p) for p in prefixes):
+            excluded = not negate
+    return excluded
+
+
+# ------------------------------------------------------------------------- the CLI
+
+
+def parse(command: list[str], where: str) -> argparse.Namespace:
+    """``command`` parsed by the real ``promptservo`` parser; a clear failure if it refuses it
+    or abbreviates a flag (argparse would accept ``--mask-enc``; a renamed flag must fail)."""
+    parser = build_parser()
+    err = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(err):
+            args = parser.parse_args(command)
+    except SystemExit:
+        pytest.fail(f"{where}: `promptservo {shlex.join(command)}` is refused:\n{err.getvalue()}")
+    leaf = parser
+    for tok in command:
+        sub = [a for a in leaf._actions if isinstance(a, argparse._SubParsersAction)]
+        if not sub or tok not in sub[0].choices:
+            break
+        leaf = sub[0].choices[tok]
+    options = {o for a in leaf._actions for o in a.option_strings}
+    inexact = [t for t in command if t.startswith("--") and t.split("=")[0] not in options]
+    assert not inexact, f"{where}: flags that are not {leaf.prog}'s own: {inexact}"
+    return args
+
+
+ZENOHD_VALUE_FLAGS = (
+    ("-c", "--config"),
+    ("-l", "--listen"),
+    ("-e", "--connect"),
+    ("-i", "--id"),
+    ("-P", "--plugin"),
+    ("--plugin-search-dir",),
+    ("--rest-http-port",),
+    ("--cfg",),
+    ("--adminspace-permissions",),
+)
+
+
+def zenohd_parser() -> argparse.ArgumentParser:
+    """The flags of zenohd 1.x (its clap ``Args``: zenohd/src/main.rs of eclipse-zenoh/zenoh)."""
+    p = argparse.ArgumentParser(prog="zenohd", add_help=False, allow_abbrev=False)
+    for names in ZENOHD_VALUE_FLAGS:
+        p.add_argument(*names, action="append")
+    p.add_argument("--no-timestamp", action="store_true")
+    p.add_argument("--no-multicast-scouting", action="store_true")
+    return p
+
+
+# ------------------------------------------------------------------------- extras and imports
+
+
+@functools.cache
+def pyproject() -> dict[str, Any]:
+    return tomllib.loads((ROOT / "pyproject.toml").read_text())
+
+
+def extra_requirements(extra: str) -> list[str]:
+    project = pyproject()["project"]
+    return [*project["dependencies"], *project["optional-dependencies"][extra]]
+
+
+def closure(requirements: list[str]) -> set[str]:
+    """Canonical names of the distributions ``requirements`` pull in (installed metadata)."""
+    seen: set[str] = set()
+    todo = [Requirement(r) for r in requirements]
+    while todo:
+        req = todo.pop()
+        name = canonicalize_name(req.name)
+        if name in seen or (req.marker is not None and not req.marker.evaluate({"extra": ""})):
+            continue
+        seen.add(name)
+        try:
+            todo += [Requirement(r) for r in md.requires(req.name) or []]
+        except md.PackageNotFoundError:
+            continue
+    return seen
+
+
+def blocked_modules(extra: str) -> list[str]:
+    """Top-level modules of every distribution some service extra names that the image of
+    ``extra`` does not install (directly or as a dependency): a container would not have them."""
+    extras = pyproject()["project"]["optional-dependencies"]
+    named = {
+        canonicalize_name(Requirement(r).name)
+        for e, reqs in extras.items()
+        if e not in ("dev", "all")
+        for r in reqs
+    }
+    missing = named - closure(extra_requirements(extra))
+    modules = {
+        mod
+        for mod, dists in md.packages_distributions().items()
+        if all(canonicalize_name(d) in missing for d in dists) and not mod.startswith("_")
+    }
+    if "torch" in missing:
+        modules.add("torch")
+    return sorted(modules)
+
+
+BLOCKER = """\
+import importlib.abc, sys
+_BLOCKED = frozenset(sys.argv.pop(1).split(","))
+class _NotInThisImage(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path=None, target=None):
+        if name.partition(".")[0] in _BLOCKED:
+            raise ModuleNotFoundError(
+                f"No module named {name!r} (not in this service's image)", name=name)
+        return None
+sys.meta_path.insert(0, _NotInThisImage())
+"""
+RUN_CLI = BLOCKER + "from services.cli import main\nsys.exit(main(sys.argv[1:]))\n"
+
+
+# ========================================================================= static checks
+
+
+def test_compose_runs_the_router_and_every_service() -> None:
+    assert set(compose()["services"]) == {"router", *SERVICES}
+
+
+def test_the_router_is_the_official_image_of_the_zenoh_the_services_use() -> None:
+    router = service("router")
+    image, _, tag = router["image"].partition(":")
+    assert image == "eclipse/zenoh" and re.fullmatch(r"\d+\.\d+\.\d+", tag), router["image"]
+    local = md.version("eclipse-zenoh")
+    assert tag.split(".")[:2] == local.split(".")[:2], (
+        f"the router image {tag} and the eclipse-zenoh tested here ({local}) differ"
+    )
+    for name in SERVICES:
+        assert dockerfile(name).args.get("ZENOH_VERSION") == tag, name
+        assert service(name)["build"]["args"]["ZENOH_VERSION"] == tag, name
+    args = zenohd_parser().parse_args([str(a) for a in router["command"]])
+    assert args.listen == [f"tcp/0.0.0.0:{ROUTER_PORT}"] and not args.connect
+    assert args.no_multicast_scouting, "multicast scouting must be off (it does not cross Docker)"
+    assert router["restart"] in RESTART_POLICIES
+    # health: the REST plugin, bound to the container's loopback only, answers the check
+    (rest,) = args.rest_http_port
+    host, _, port = rest.rpartition(":")
+    assert host == "127.0.0.1", "keep the router's REST API (it can write the key space) private"
+    test = health_test(router)
+    assert test[0] == "wget", test
+    url = urlsplit(test[-1])
+    assert (url.hostname, url.port) == ("127.0.0.1", int(port)) and url.path.startswith("/@/")
+    assert [p[2] for p in published(router)] == [ROUTER_PORT]
+
+
+@pytest.mark.parametrize("name", SERVICES)
+def test_each_service_builds_from_its_dockerfile_with_a_real_command(name: str) -> None:
+    svc = service(name)
+    assert (COMPOSE.parent / svc["build"]["context"]).resolve() == ROOT
+    assert svc["build"]["dockerfile"] == f"services/{name}/Dockerfile"
+    assert (ROOT / svc["build"]["dockerfile"]).is_file()
+    df = dockerfile(name)
+    assert df.exec_form("ENTRYPOINT") == ENTRYPOINT
+    assert (ROOT / "services" / "__main__.py").is_file()
+    for where, command in (
+        ("compose", [str(c) for c in svc["command"]]),
+        (f"{df.path.name} CMD", df.exec_form("CMD")),
+    ):
+        args = parse(command, f"{name} ({where})")
+        assert command[: len(SUBCOMMAND[name])] == SUBCOMMAND[name]
+        assert callable(args.func)
+        # the bus: a client of the router only, multicast off, waiting for the router
+        assert args.mode == "client", f"{name} ({where}) must join the router as a client"
+        assert args.connect == [f"tcp/{ROUTER_HOST}:{ROUTER_PORT}"], args.connect
+        assert args.no_multicast and not args.listen
+        assert args.connect_wait and args.connect_wait >= 10
+        assert args.zenoh_config is None or (ROOT / args.zenoh_config).is_file()
+    assert svc["restart"] in RESTART_POLICIES
+    assert svc.get("init") is True, "init: true reaps children and forwards SIGTERM"
+
+
+@pytest.mark.parametrize("name", BUS_SERVICES)
+def test_bus_services_serve_metrics_and_health_on_9100(name: str) -> None:
+    svc = service(name)
+    args = parse([str(c) for c in svc["command"]], name)
+    assert args.metrics_port == METRICS_PORT
+    url = health_url(svc)
+    assert (url.hostname, url.port, url.path) == ("127.0.0.1", args.metrics_port, "/healthz")
+    assert str(METRICS_PORT) in [str(p) for p in svc.get("expose", [])]
+    assert not svc.get("ports"), f"{name} is reached over the bus only; publish no ports"
+    # the image's own HEALTHCHECK asks the port its environment gives the metrics server
+    df = dockerfile(name)
+    assert df.env()["PROMPTSERVO_METRICS_PORT"] == str(METRICS_PORT)
+    (check,) = df.final("HEALTHCHECK")
+    assert json.loads(check.split("CMD", 1)[1]) == ["python", HEALTHCHECK_BIN]
+
+
+def test_the_gateway_health_check_and_port_agree() -> None:
+    svc = service("gateway")
+    args = parse([str(c) for c in svc["command"]], "gateway")
+    assert args.host == "0.0.0.0"
+    url = health_url(svc)
+    assert (url.hostname, url.port, url.path) == ("127.0.0.1", args.port, "/healthz")
+    assert [p[2] for p in published(svc)] == [args.port]
+    df = dockerfile("gateway")
+    (check,) = df.final("HEALTHCHECK")
+    port = int(df.env()["PROMPTSERVO_GATEWAY_PORT"])
+    assert json.loads(check.split("CMD", 1)[1]) == [
+        "python",
+        HEALTHCHECK_BIN,
+        f"http://127.0.0.1:{port}/healthz",
+    ]
+    assert df.env()["PROMPTSERVO_GATEWAY_HOST"] == "0.0.0.0"
+
+
+def test_published_ports_default_to_the_loopback() -> None:
+    for name, svc in compose()["services"].items():
+        for host, _, _ in published(svc):
+            assert host == "127.0.0.1", f"{name}: publish on 127.0.0.1 unless told otherwise"
+
+
+@functools.cache
+def code_text() -> str:
+    files = [*(ROOT / "services").rglob("*.py"), DEPLOY / "healthcheck.py"]
+    return "\n".join(f.read_text() for f in files)
+
+
+def read_by_the_code(name: str) -> bool:
+    return re.search(rf"""["']{re.escape(name)}["']""", code_text()) is not None
+
+
+def test_every_environment_variable_is_one_the_code_reads() -> None:
+    unread = []
+    for name, svc in compose()["services"].items():
+        for var in environment(svc):
+            if name == "router":
+                assert var == "RUST_LOG", f"router: zenohd reads RUST_LOG only, not {var}"
+            elif not read_by_the_code(var):
+                unread.append(f"compose {name}: {var}")
+    for name in SERVICES:
+        for var in dockerfile(name).env():
+            if not RUNTIME_ENV.match(var) and not read_by_the_code(var):
+                unread.append(f"services/{name}/Dockerfile: {var}")
+    assert not unread, "environment no code reads (a typo, or a setting not implemented yet):\n" + (
+        "\n".join(unread)
+    )
+    assert environment(service("gateway"))["PROMPTSERVO_LOG_FORMAT"] in ("text", "json")
+
+
+def test_the_gateway_keys_come_from_a_secret_and_its_tasks_live_on_a_volume() -> None:
+    gw = service("gateway")
+    env = environment(gw)
+    secrets = compose()["secrets"]
+    keys_file = PurePosixPath(env["PROMPTSERVO_API_KEYS_FILE"])
+    assert keys_file.parent == PurePosixPath("/run/secrets")
+    assert keys_file.name in gw["secrets"] and keys_file.name in secrets
+    assert secrets[keys_file.name]["file"], "the secret must name its file"
+    assert "PROMPTSERVO_API_KEYS" not in env, "keep keys out of the compose file"
+    mounts = volume_mounts(gw)
+    db = PurePosixPath(env["PROMPTSERVO_DB"])
+    assert any(db.is_relative_to(t) for t in mounts), f"{db} is not on a volume: {mounts}"
+    assert set(mounts.values()) <= set(compose()["volumes"])
+    default = PurePosixPath(secrets[keys_file.name]["file"])
+    ignored = (DEPLOY / ".gitignore").read_text().split()
+    assert f"/{default.parts[0]}/" in ignored, f"deploy/.gitignore must ignore {default.parent}/"
+
+
+def test_the_sim_writes_its_runs_to_a_volume_and_runs_the_scene_of_the_drive_prompt() -> None:
+    from services.sim.robot import resolve_target
+    from services.sim.scenes import load_grasp_scene
+
+    sim = service("sim")
+    args = parse([str(c) for c in sim["command"]], "sim")
+    mounts = volume_mounts(sim)
+    assert any(PurePosixPath(args.out).is_relative_to(t) for t in mounts), (args.out, mounts)
+    assert set(mounts.values()) <= set(compose()["volumes"])
+    prompt = load_script("drive_task").build_parser().parse_args([]).prompt
+    target, why = resolve_target(load_grasp_scene(args.scene).scene, prompt)
+    assert target is not None, (
+        f"drive_task's prompt {prompt!r} fits no object of {args.scene}: {why}"
+    )
+
+
+def test_dependencies_wait_for_a_healthy_router_and_every_service_has_a_health_check() -> None:
+    services = compose()["services"]
+    for name, svc in services.items():
+        health_test(svc)
+        hc = svc["healthcheck"]
+        for key in ("interval", "timeout", "retries", "start_period"):
+            assert key in hc, f"{name}: healthcheck.{key}"
+        deps = svc.get("depends_on") or {}
+        assert isinstance(deps, dict), f"{name}: depends_on with conditions"
+        if name != "router":
+            assert deps.get("router", {}).get("condition") == "service_healthy", name
+        for dep, cond in deps.items():
+            assert dep in services and dep != name, (name, dep)
+            assert cond["condition"] in ("service_started", "service_healthy")
+            if cond["condition"] == "service_healthy":
+                assert services[dep].get("healthcheck"), f"{name} waits for {dep}'s health"
+
+    def visit(name: str, path: tuple[str, ...]) -> None:
+        assert name not in path, f"depends_on cycle: {' -> '.join((*path, name))}"
+        for dep in services[name].get("depends_on") or {}:
+            visit(dep, (*path, name))
+
+    for name in services:
+        visit(name, ())
+
+
+def test_the_segmenter_runs_the_baked_in_model() -> None:
+    args = parse([str(c) for c in service("segmenter")["command"]], "segmenter")
+    df = dockerfile("segmenter")
+    model = df.env()["PROMPTSERVO_MODEL"]
+    copies = df.copies()
+    assert model in copies, f"the image must COPY the model to {model}: {copies}"
+    src = ROOT / copies[model]
+    assert (src / "config.json").is_file()
+    weights = src / "model.safetensors"
+    assert weights.is_file() and weights.stat().st_size > 100_000, "weights (not a pointer)"
+    assert src.resolve() == (ROOT / "models" / "tabletop-tiny").resolve()
+    assert args.checkpoint in (None, model) and not args.oracle
+    assert args.device == "cpu"
+
+
+@pytest.mark.parametrize("name", SERVICES)
+def test_each_dockerfile_is_non_root_healthy_and_installs_only_its_extra(name: str) -> None:
+    df = dockerfile(name)
+    base = df.base_image()
+    if name == "segmenter":
+        assert re.fullmatch(r"pytorch/pytorch:2\.\d+\.\d+-cuda12\.\d+-cudnn9-runtime", base), base
+    else:
+        assert base == "python:3.11-slim", base
+    assert installed_extra(df) == name
+    torchless = not any(
+        canonicalize_name(Requirement(r).name) == "torch" for r in extra_requirements(name)
+    )
+    assert torchless == (name != "segmenter")
+    users = df.final("USER")
+    assert users and users[-1] not in ("root", "0"), f"{df.path}: run as a non-root USER"
+    assert df.final("HEALTHCHECK"), f"{df.path}: HEALTHCHECK"
+    assert df.copies().get(HEALTHCHECK_BIN) == "deploy/healthcheck.py"
+    workdir = df.final("WORKDIR")[-1]
+    assert any(f"install -d -o {users[-1]}" in r and workdir in r for r in df.all("RUN")), (
+        f"{df.path}: the WORKDIR {workdir} (volumes mount there) must belong to {users[-1]}"
+    )
+    for src in df.context_sources():
+        path = ROOT / src
+        assert path.exists(), f"{df.path}: COPY {src}: no such file in the build context"
+        files = [path] if path.is_file() else [p for p in path.rglob("*") if p.is_file()]
+        kept = [p for p in files if not dockerignored(p.relative_to(ROOT).as_posix())]
+        assert kept, f"{df.path}: COPY {src}: .dockerignore excludes all of it"
+        if src in ("pyproject.toml", "README.md", "deploy/healthcheck.py"):
+            assert kept == files, f".dockerignore excludes {src}"
+
+
+def test_dockerignore_keeps_secrets_caches_and_the_venv_out() -> None:
+    for rel in (
+        ".venv/bin/python",
+        ".git/HEAD",
+        "runs/sim/robot-0/report.json",
+        "services/bus/__pycache__/keys.cpython-311.pyc",
+        "deploy/secrets/api-keys",
+        "deploy/zenoh/certs/ca.key",
+        "deploy/zenoh/certs/usrpwd.txt",
+        ".pytest_cache/v/cache/lastfailed",
+        "models/other-model/model.safetensors",
+    ):
+        assert dockerignored(rel), rel
+    for rel in ("services/bus/keys.py", "models/tabletop-tiny/config.json", "pyproject.toml"):
+        assert not dockerignored(rel), rel
+
+
+def test_the_gpu_overlay_gives_the_segmenter_a_gpu_and_changes_nothing_else() -> None:
+    overlay = yaml.safe_load(GPU_OVERLAY.read_text())
+    assert set(overlay) == {"services"} and set(overlay["services"]) == {"segmenter"}
+    seg = overlay["services"]["segmenter"]
+    assert set(seg) == {"command", "deploy"}
+    (device,) = seg["deploy"]["resources"]["reservations"]["devices"]
+    assert device["driver"] == "nvidia" and "gpu" in device["capabilities"]
+    merged = load_compose(COMPOSE, GPU_OVERLAY)["services"]["segmenter"]
+    base, gpu = (
+        vars(parse([str(c) for c in s["command"]], "segmenter"))
+        for s in (service("segmenter"), merged)
+    )
+    assert gpu.pop("device") == "cuda" and base.pop("device") == "cpu"
+    assert base == gpu, "the overlay's command must be the base one with --device cuda"
+    rest = {k: v for k, v in merged.items() if k not in ("command", "deploy")}
+    assert rest == {k: v for k, v in service("segmenter").items() if k != "command"}
+
+
+@pytest.mark.parametrize("name", SERVICES)
+def test_each_service_imports_and_parses_with_only_its_extra(name: str) -> None:
+    """What the container has: its extra's packages only (torch blocked outside the segmenter)."""
+    blocked = blocked_modules(name)
+    if name != "segmenter":
+        assert "torch" in blocked
+    assert "services" not in blocked and "numpy" not in blocked and "zenoh" not in blocked
+    modules = [f"services.{name}.service"] if name != "gateway" else []
+    modules += {"gateway": ["services.gateway.app", "services.gateway.zenoh_bus"]}.get(name, [])
+    modules += {"sim": ["services.sim.robot", "services.sim.loop", "services.sim.recording"]}.get(
+        name, []
+    )
+    code = BLOCKER + (
+        "import importlib, json\n"
+        "from services.cli import build_parser\n"
+        f"args = build_parser().parse_args({[str(c) for c in service(name)['command']]!r})\n"
+        f"for m in {modules!r}:\n"
+        "    importlib.import_module(m)\n"
+        "print(json.dumps(sorted(m for m in sys.modules if m.partition('.')[0] in _BLOCKED)))\n"
+    )
+    out = subprocess.run(
+        [PY, "-c", code, ",".join(blocked)], capture_output=True, text=True, cwd=ROOT, timeout=60
+    )
+    assert out.returncode == 0, f"{name} needs a package outside its extra:\n{out.stderr}"
+    assert json.loads(out.stdout.splitlines()[-1]) == []
+
+
+def load_script(name: str) -> Any:
+    """A stand-alone script of deploy/ as a module."""
+    spec = importlib.util.spec_from_file_location(f"deploy_{name}", DEPLOY / f"{name}.py")
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _compose_test(path: Path) -> subprocess.CompletedProcess[str]:
+    bash = shutil.which("bash")
+    assert bash is not None
+    env = {"PATH": str(path), "HOME": str(path)}
+    return subprocess.run(
+        [bash, str(DEPLOY / "compose-test.sh")], capture_output=True, text=True, env=env, timeout=30
+    )
+
+
+def test_compose_test_fails_clearly_without_docker(tmp_path: Path) -> None:
+    out = _compose_test(tmp_path)  # nothing on PATH: no docker
+    assert out.returncode == 2, out
+    assert "docker is not installed" in out.stderr and "tests/test_compose.py" in out.stderr
+    for tool in ("grep", "tail"):
+        (tmp_path / tool).symlink_to(shutil.which(tool) or f"/usr/bin/{tool}")
+    docker = tmp_path / "docker"  # a client whose daemon is not running, as here
+    docker.write_text(
+        "#!/bin/sh\necho 'Client:'\necho ' Version: 28'\necho\n"
+        "echo 'Cannot connect to the Docker daemon at unix:///var/run/docker.sock.'\nexit 1\n"
+    )
+    docker.chmod(0o755)
+    out = _compose_test(tmp_path)
+    assert out.returncode == 2, out
+    assert "the Docker daemon is not reachable (Cannot connect to the Docker daemon" in out.stderr
+    makefile = (ROOT / "Makefile").read_text()
+    assert re.search(r"^compose-test:\n\tbash deploy/compose-test\.sh$", makefile, re.M)
+    assert re.search(r"^\.PHONY:.*\bcompose-test\b", makefile, re.M)
+
+
+# ========================================================================= the topology, locally
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@dataclass
+class Local:
+    """How one compose service runs here: its argv, environment, folder and health check."""
+
+    name: str
+    argv: list[str]
+    env: dict[str, str]
+    cwd: str
+    health: list[str] | None
+    ports: dict[int, int]
+
+
+class Translation:
+    """Container names, ports and paths -> this machine's (free ports, a temporary folder)."""
+
+    def __init__(self, model: Mapping[str, Any], tmp: Path) -> None:
+        self.model = model
+        self.tmp = tmp
+        self.router_port = free_port()
+        self.ports: dict[str, dict[int, int]] = {}
+        for name in SERVICES:
+            svc = model["services"][name]
+            inside = {METRICS_PORT} if name in BUS_SERVICES else set()
+            inside |= {p[2] for p in published(svc)}
+            self.ports[name] = {p: free_port() for p in inside}
+        (tmp / "secrets").mkdir()
+        self.key = secrets.token_urlsafe(32)
+        for secret in model.get("secrets", {}):
+            (tmp / "secrets" / secret).write_text(f"# local test key\n{self.key}\n")
+
+    def paths(self, name: str) -> dict[str, str]:
+        """Container path -> local path: volumes, secrets, the image's COPYs and WORKDIR."""
+        svc = self.model["services"][name]
+        out = {t: str(self.tmp / "volumes" / v) for t, v in volume_mounts(svc).items()}
+        out |= {f"/run/secrets/{s}": str(self.tmp / "secrets" / s) for s in svc.get("secrets", [])}
+        df = dockerfile(name)
+        out |= {dest: str(ROOT / src) for dest, src in df.copies().items()}
+        workdir = df.final("WORKDIR")[-1]
+        out.setdefault(workdir, str(self.tmp / "workdirs" / name))
+        return out
+
+    def value(self, name: str, text: str) -> str:
+        text = text.replace(f"{ROUTER_HOST}:{ROUTER_PORT}", f"127.0.0.1:{self.router_port}")
+        text = text.replace("0.0.0.0", "127.0.0.1")
+        for inside, local in sorted(self.paths(name).items(), key=lambda kv: -len(kv[0])):
+            if text == inside or text.startswith(inside.rstrip("/") + "/"):
+                return local + text[len(inside) :]
+        return text
+
+    def port_flags(self, name: str, argv: list[str]) -> list[str]:
+        out = list(argv)
+        for i, tok in enumerate(out[:-1]):
+            if tok in ("--metrics-port", "--port") and int(out[i + 1]) in self.ports[name]:
+                out[i + 1] = str(self.ports[name][int(out[i + 1])])
+        return out
+
+    def url(self, name: str, url: str) -> str:
+        parts = urlsplit(url)
+        assert parts.port in self.ports[name], f"{name}: health check on {parts.port}?"
+        netloc = f"{parts.hostname}:{self.ports[name][parts.port]}"
+        return urlunsplit(parts._replace(netloc=netloc))
+
+    def local(self, name: str) -> Local:
+        svc = self.model["services"][name]
+        df = dockerfile(name)
+        argv = [self.value(name, str(c)) for c in svc["command"]]
+        argv = self.port_flags(name, argv)
+        env: dict[str, str] = {}
+        for k, v in {**df.env(), **environment(svc)}.items():
+            if RUNTIME_ENV.match(k):
+                continue
+            env[k] = self.value(name, v)
+            if k == "PROMPTSERVO_METRICS_PORT" and int(v) in self.ports[name]:
+                env[k] = str(self.ports[name][int(v)])
+            if k == "PROMPTSERVO_GATEWAY_PORT" and int(v) in self.ports[name]:
+                env[k] = str(self.ports[name][int(v)])
+        entry = df.exec_form("ENTRYPOINT")
+        assert entry == ENTRYPOINT
+        blocked = ",".join(blocked_modules(installed_extra(df)))
+        test = health_test(svc)
+        script = self.paths(name)[test[1]]
+        health = [PY, script, self.url(name, test[2])]
+        cwd = self.paths(name)[df.final("WORKDIR")[-1]]
+        return Local(name, [PY, "-c", RUN_CLI, blocked, *argv], env, cwd, health, self.ports[name])
+
+    def router(self) -> list[str]:
+        """zenohd's flags as ``promptservo router`` flags (the same Zenoh router, in Python)."""
+        args = zenohd_parser().parse_args(
+            [str(c) for c in self.model["services"]["router"]["command"]]
+        )
+        argv = [PY, "-m", "services", "router"]
+        for ep in args.listen:
+            argv += [
+                "--listen",
+                ep.replace(f"0.0.0.0:{ROUTER_PORT}", f"127.0.0.1:{self.router_port}"),
+            ]
+        if args.no_multicast_scouting:
+            argv.append("--no-multicast")
+        return argv
+
+
+def start_order(model: Mapping[str, Any]) -> list[str]:
+    order: list[str] = []
+
+    def visit(name: str) -> None:
+        for dep in model["services"][name].get("depends_on") or {}:
+            visit(dep)
+        if name not in order:
+            order.append(name)
+
+    for name in model["services"]:
+        visit(name)
+    return order
+
+
+@pytest.fixture
+def topology(
+    tmp_path: Path,
+) -> Iterator[tuple[Supervisor, io.StringIO, Translation, dict[str, Local]]]:
+    model = compose()
+    tr = Translation(model, tmp_path)
+    check = load_script("healthcheck").check
+    log = io.StringIO()
+    sup = Supervisor(log, grace_s=10.0)
+    locals_: dict[str, Local] = {}
+    try:
+        for name in start_order(model):
+            if name == "router":
+                ready = functools.partial(port_open, "127.0.0.1", tr.router_port)
+                sup.start(ProcessSpec("router", tr.router(), ready=ready))
+                sup.wait_ready(30, ["router"])
+                continue
+            loc = locals_[name] = tr.local(name)
+            Path(loc.cwd).mkdir(parents=True, exist_ok=True)
+            url = loc.health[2] if loc.health else ""
+            sup.start(
+                ProcessSpec(
+                    name,
+                    loc.argv,
+                    env=loc.env,
+                    cwd=loc.cwd,
+                    ready=lambda u=url: check(u, 1.0) is None,
+                )
+            )
+        sup.wait_ready(90)
+    except StartupError as exc:
+        sup.stop()
+        pytest.fail(f"{exc}\n--- all logs ---\n{log.getvalue()[-6000:]}")
+    yield sup, log, tr, locals_
+    sup.stop()
+
+
+def test_the_compose_topology_runs_as_local_processes_and_drives_a_task(topology: Any) -> None:
+    sup, log, tr, locals_ = topology
+
+    def tail() -> str:
+        return "\n".join(log.getvalue().splitlines()[-80:])
+
+    for name, loc in locals_.items():  # the compose health checks themselves, as commands
+        assert loc.health is not None
+        out = subprocess.run(loc.health, capture_output=True, text=True, timeout=20)
+        assert out.returncode == 0, f"{name}'s health check failed: {out.stderr}\n{tail()}"
+    gw_port = tr.ports["gateway"][8000]
+    drive = subprocess.run(
+        [
+            PY,
+            str(DEPLOY / "drive_task.py"),
+            "--url",
+            f"http://127.0.0.1:{gw_port}",
+            "--key-file",
+            str(tr.tmp / "secrets" / "api_keys"),
+            "--check-auth",
+            "--ready-timeout",
+            "30",
+            "--timeout",
+            "90",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=150,
+    )
+    assert drive.returncode == 0, f"{drive.stderr}\n{drive.stdout}\n--- services ---\n{tail()}"
+    task = json.loads(drive.stdout.splitlines()[-1])
+    assert task["state"] == "succeeded", task
+    # the sim wrote the task's report where the compose file mounts its volume
+    sim_out = parse([str(c) for c in service("sim")["command"]], "sim").out
+    report = Path(tr.value("sim", sim_out)) / task["robot"] / task["id"] / "report.json"
+    deadline = time.monotonic() + 10
+    while not report.is_file():  # written as the sim closes the episode, just after the verdict
+        assert time.monotonic() < deadline, f"no sim report at {report}\n{tail()}"
+        time.sleep(0.1)
+    rep = json.loads(report.read_text())
+    assert rep["success"] and rep["target"]["kind"] == "banana", rep
+    # the gateway kept the task in its SQLite file on the volume
+    db = Path(locals_["gateway"].env["PROMPTSERVO_DB"])
+    assert db.is_file() and db.is_relative_to(tr.tmp / "volumes")
+    codes = sup.stop()
+    assert codes and all(code == 0 for code in codes.values()), f"unclean exits {codes}\n{tail()}"
