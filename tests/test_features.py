@@ -123,6 +123,21 @@ def test_largest_component_ignores_a_small_blob() -> None:
     assert lost.reason == "only 36 pixels above 0.5 in the largest component (need 50)"
 
 
+def test_previous_point_tracks_the_blob_it_came_from() -> None:
+    """A segmenter that lights up a bigger second object must not pull the servo over to it."""
+    m = ellipse_map(60.0, 80.0, 20, 8, 30.0)  # the target, smaller
+    m = np.maximum(m, ellipse_map(140.0, 110.0, 32, 12, -20.0))  # a bigger distractor
+    big = extract_features(m, largest_component=True)
+    kept = extract_features(m, largest_component=True, previous_point=np.array([64.0, 84.0]))
+    assert isinstance(big, Features) and isinstance(kept, Features)
+    np.testing.assert_allclose(big.point, [140, 110], atol=0.6)  # the largest blob
+    np.testing.assert_allclose(kept.point, [60, 80], atol=0.6)  # the one it was tracking
+    # A blob below min_support is never the tracked one, however near.
+    m[75:79, 60:64] = 1.0
+    near_speck = extract_features(m, largest_component=True, previous_point=np.array([61.0, 77.0]))
+    assert isinstance(near_speck, Features) and near_speck.support > 50
+
+
 def test_soft_probabilities_and_custom_threshold() -> None:
     m = ellipse_map(100.0, 80.0, 40, 12, 45.0) * 0.7
     assert isinstance(extract_features(m), Features)

@@ -25,7 +25,7 @@ def drive(robot: SimRobot, max_steps: int = 150, prompt: str = PROMPT) -> tuple[
 
     The oracle segments ``prompt``, which need not be what the task asked for."""
     cfg = robot.config
-    composer = ComposerState(cfg.heuristics)
+    composer = ComposerState(cfg.heuristics, track_target=cfg.track_target)
     composer.on_task(TaskSpec(robot=robot.robot, frame_id=0, task_id="t1", prompt=prompt,
                               constraints=("p2p", "par")))  # fmt: skip
     controller = UIBVSController(cfg.controller_config())

@@ -445,6 +445,7 @@ def compose(
     min_support: int = 50,
     largest_component: bool = False,
     previous_direction: np.ndarray | None = None,
+    previous_point: np.ndarray | None = None,
 ) -> Composition:
     """Probability map -> stacked constraint errors, e.g. ``compose(m, ["p2p", "par"])``.
 
@@ -461,6 +462,7 @@ def compose(
         min_support=min_support,
         largest_component=largest_component,
         previous_direction=previous_direction,
+        previous_point=previous_point,
     )
     m = np.asarray(prob_map)
     return compose_features(feats, names, (m.shape[0], m.shape[1]), heuristics)

@@ -101,15 +101,24 @@ def canonical_direction(direction: np.ndarray, previous: np.ndarray | None = Non
     return d
 
 
-def _largest_component(mask: np.ndarray) -> np.ndarray:
+def _largest_component(
+    mask: np.ndarray, near: np.ndarray | None = None, min_area: int = 1
+) -> np.ndarray:
+    """The biggest 8-connected blob; with ``near`` (x, y), the blob of at least ``min_area``
+    pixels whose centroid is closest to it (the largest when none is big enough)."""
     import cv2  # lazy: only this option needs opencv
 
-    count, labels, stats, _ = cv2.connectedComponentsWithStats(
+    count, labels, stats, centroids = cv2.connectedComponentsWithStats(
         mask.astype(np.uint8), connectivity=8
     )
     if count <= 2:  # background + at most one component
         return mask
     areas = stats[1:, cv2.CC_STAT_AREA]
+    if near is not None:
+        big = np.nonzero(areas >= min_area)[0]
+        if big.size:
+            d = np.linalg.norm(centroids[1:][big] - np.asarray(near, float)[:2], axis=1)
+            return labels == (1 + int(big[int(np.argmin(d))]))
     return labels == (1 + int(np.argmax(areas)))
 
 
@@ -120,13 +129,17 @@ def extract_features(
     min_support: int = 50,
     largest_component: bool = False,
     previous_direction: np.ndarray | None = None,
+    previous_point: np.ndarray | None = None,
 ) -> Features | TargetNotFound:
     """Principal point and line of the pixels with probability ``> threshold``.
 
     ``min_support`` rejects specks that would give a meaningless PCA. ``largest_component`` keeps
     only the biggest 8-connected blob, so a stray false positive elsewhere does not drag the
     principal point (support then counts that blob only). ``previous_direction`` makes the axis
-    sign follow the last frame (see :func:`canonical_direction`).
+    sign follow the last frame (see :func:`canonical_direction`). With ``largest_component``,
+    ``previous_point`` (the last frame's principal point) tracks the target: the blob nearest it
+    is kept instead of the biggest, so a segmenter that also lights up another object for a
+    frame does not make the servo jump to it.
     """
     m = np.asarray(prob_map)
     if m.ndim != 2:
@@ -143,7 +156,7 @@ def extract_features(
     if above == 0:
         return TargetNotFound(f"no pixels above {threshold:g}", 0)
     if largest_component:
-        mask = _largest_component(mask)
+        mask = _largest_component(mask, previous_point, min_support)
     ys, xs = np.nonzero(mask)
     support = int(xs.size)
     if support < min_support:

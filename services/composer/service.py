@@ -71,10 +71,13 @@ class _Track:
     constraints: tuple[str, ...] | None = None
     """Decided at the task's first frame with a target (round targets drop line constraints)."""
     direction: np.ndarray | None = None
+    point: np.ndarray | None = None
 
 
 class ComposerState:
-    """Per-robot composition state: the task's constraints and the last principal direction."""
+    """Per-robot composition state: the task's constraints, the last principal direction and,
+    with ``track_target``, the last principal point (the mask blob nearest it is kept, so a
+    segmenter that also lights up another object does not make the servo jump to it)."""
 
     def __init__(
         self,
@@ -82,8 +85,10 @@ class ComposerState:
         threshold: float = 0.5,
         min_support: int = 50,
         round_elongation: float = TaskConfig.round_elongation,
+        track_target: bool = True,
     ) -> None:
         self.heuristics = heuristics
+        self.track_target = track_target
         self.round_elongation = round_elongation
         self.threshold = threshold
         self.min_support = min_support
@@ -131,7 +136,7 @@ class ComposerState:
             track = _Track(mask.task_id, names)
             self._tracks[mask.robot] = track
         prob = mask.prob.astype(np.float32) / 255.0
-        comp = self._compose(prob, track.constraints or names, track.direction)
+        comp = self._compose(prob, track.constraints or names, track.direction, track.point)
         if track.constraints is None and comp.features is not None:
             chosen, note = select_constraints(
                 names, comp.features.elongation, self.round_elongation
@@ -145,13 +150,17 @@ class ComposerState:
                     note,
                     extra=log_ids(mask.robot, mask.task_id),
                 )
-                comp = self._compose(prob, chosen, track.direction)
+                comp = self._compose(prob, chosen, track.direction, track.point)
         if comp.features is not None:
-            track.direction = comp.features.direction
+            track.direction, track.point = comp.features.direction, comp.features.point
         return comp
 
     def _compose(
-        self, prob: np.ndarray, names: tuple[str, ...], direction: np.ndarray | None
+        self,
+        prob: np.ndarray,
+        names: tuple[str, ...],
+        direction: np.ndarray | None,
+        point: np.ndarray | None,
     ) -> Composition:
         return compose(
             prob,
@@ -159,7 +168,9 @@ class ComposerState:
             self.heuristics,
             threshold=self.threshold,
             min_support=self.min_support,
+            largest_component=self.track_target,
             previous_direction=direction,
+            previous_point=point if self.track_target else None,
         )
 
 
@@ -234,6 +245,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--min-support", type=int, default=50, help="fewest target pixels for a target (50)"
     )
+    parser.add_argument(
+        "--no-track",
+        action="store_true",
+        help="compose from every pixel above the threshold instead of following one blob "
+        "(the largest at first, then the one nearest the last principal point)",
+    )
     parser.add_argument("--log-level", default="INFO", help="logging level (INFO)")
     add_bus_arguments(parser)
     add_observability_arguments(parser)
@@ -244,7 +261,9 @@ def run(args: argparse.Namespace, stop: ShutdownFlag | threading.Event) -> int:
     instance = args.instance or default_instance_id(SERVICE)
     obs = ObservabilitySettings.from_args(args)
     metrics = ComposerMetrics(instance)
-    state = ComposerState(Heuristics(), args.threshold, args.min_support)
+    state = ComposerState(
+        Heuristics(), args.threshold, args.min_support, track_target=not args.no_track
+    )
     counter = FrameCounter()
     session = open_session(settings)
     publishers: dict[str, MessagePublisher] = {}

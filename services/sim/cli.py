@@ -57,6 +57,12 @@ def _loop_arguments(p: argparse.ArgumentParser) -> None:
         metavar="SIGMA",
         help="camera sensor noise, Gaussian sigma in 0..1 image units (default 0)",
     )
+    p.add_argument(
+        "--no-track",
+        action="store_true",
+        help="compose from every mask pixel above 0.5 instead of following one blob (the "
+        "largest at first, then the one nearest the last principal point)",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object on the last line")
 
 

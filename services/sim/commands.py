@@ -76,6 +76,7 @@ def loop_config(args: argparse.Namespace) -> LoopConfig:
             controller=args.controller,
             max_steps=args.max_steps,
             noise_sigma=args.noise,
+            track_target=not getattr(args, "no_track", False),
         )
     except ValueError as exc:
         raise CliError(str(exc)) from None

@@ -106,6 +106,9 @@ class LoopConfig:
     mount: CameraMount = field(default_factory=CameraMount)
     heuristics: Heuristics = field(default_factory=Heuristics)
     largest_component: bool = False
+    track_target: bool = True
+    """Follow one mask blob: the largest at first, then the one nearest the last principal
+    point (as the composer service does by default; ``--no-track`` there)."""
     geometry: ArmGeometry = field(default_factory=ArmGeometry)
 
     def __post_init__(self) -> None:
@@ -330,13 +333,16 @@ def run_grasp(
         view = camera.render(scene, physics.ee_pose(), noise_rng)
         return view, segmenter(view, scene.object(tid), prompt_text)
 
-    def comp_of(prob: NDArray[np.float32], names: tuple[str, ...], prev: Any) -> Composition:
+    def comp_of(
+        prob: NDArray[np.float32], names: tuple[str, ...], prev: Any, point: Any = None
+    ) -> Composition:
         return compose(
             prob,
             names,
             cfg.heuristics,
-            largest_component=cfg.largest_component,
+            largest_component=cfg.largest_component or cfg.track_target,
             previous_direction=prev,
+            previous_point=point if cfg.track_target else None,
         )
 
     def emit(step: int, title: str, view: View, prob: Any, comp: Composition | None) -> None:
@@ -376,15 +382,15 @@ def run_grasp(
 
     records: list[StepRecord] = []
     states: list[dict[str, Any]] = []
-    prev_dir = None
+    prev_dir = prev_pt = None
     last_state = None
     converged_at = None
     step = 0
     cmd = None
     while True:
-        comp = comp_of(prob, names, prev_dir)
+        comp = comp_of(prob, names, prev_dir, prev_pt)
         if comp.features is not None:
-            prev_dir = comp.features.direction
+            prev_dir, prev_pt = comp.features.direction, comp.features.point
         q = physics.joint_angles()
         if model is not None:
             model.target = scene.object(tid)

@@ -197,7 +197,7 @@ class SimRobot:
             constraints=tuple(names),
             q0=q0,
             grasp_task=GraspTask(str(tid), self.config.task) if tid is not None else None,
-            composer=ComposerState(self.config.heuristics),
+            composer=ComposerState(self.config.heuristics, track_target=self.config.track_target),
             sim_t0=self.physics.time,
         )
         if self.out_dir is not None:
