@@ -128,3 +128,72 @@ def test_evaluate_command_explains_a_missing_checkpoint(tmp_path: Path, capsys) 
     )
     assert rc == 2
     assert "does not exist" in capsys.readouterr().err
+
+
+def test_groups_are_scored_on_their_own_and_the_weakest_leads() -> None:
+    samples = pair_samples(4)
+
+    class HalfOracle(Oracle):
+        """Perfect on referents 0-1 (group "mug"), inverted on 2-3 (group "marker")."""
+
+        def predict(self, images: list[np.ndarray], prompts: list[str]) -> list[np.ndarray]:
+            out = []
+            for img, p in zip(images, prompts, strict=True):
+                k = next(i for i, s in enumerate(samples) if s.image.tobytes() == img.tobytes())
+                m = self.by_prompt[(img.tobytes(), p)].astype(np.float32)
+                out.append(m if k // 2 < 2 else 1 - m)
+            return out
+
+    ev = evaluate_segmenter(
+        HalfOracle(samples),
+        samples,
+        batch_size=3,
+        progress=False,
+        group_of=lambda i: "mug" if i // 2 < 2 else "marker",
+    )
+    assert set(ev.groups) == {"mug", "marker"}
+    mug, marker = ev.groups["mug"], ev.groups["marker"]
+    assert mug["object"]["n"] == mug["affordance"]["n"] == 2 and mug["overall"]["n"] == 4
+    assert mug["object"]["mae"] == 0 and mug["object"]["sm"] == pytest.approx(1.0)
+    assert marker["object"]["mae"] == pytest.approx(1.0)
+    # The pooled result sits between the groups; the table puts the weak group first.
+    assert 0 < ev.results["object"]["mae"] < 1
+    rows = [line.split()[:2] for line in ev.group_table().splitlines()[1:]]
+    assert rows == [
+        ["marker", "object"],
+        ["marker", "affordance"],
+        ["mug", "object"],
+        ["mug", "affordance"],
+    ]
+    assert set(ev.to_json()["groups"]["marker"]) == {"overall", "object", "affordance"}
+    # Without group_of there are no groups, and the JSON keeps its three keys.
+    plain = evaluate_segmenter(Oracle(samples), samples, progress=False)
+    assert plain.groups == {} and set(plain.to_json()) == {"overall", "object", "affordance"}
+
+
+def test_workspace_referent_kind_names_the_object_each_test_prompt_refers_to() -> None:
+    from services.segmenter.data.workspace import WorkspaceDataset
+
+    ds = WorkspaceDataset(seed=3, n=4, size=64, split="test", train=False, progress=False)
+    for i in range(len(ds)):
+        s = ds[i]
+        referent = int(s.source_id.rsplit("/", 1)[1])
+        assert ds.referent_kind(i) == ds.rendered(i // 2).scene.object(referent).kind
+        assert ds.referent_kind(i) == ds.referent_kind(i ^ 1)  # a pair shares its referent
+    train = WorkspaceDataset(seed=3, n=2, size=64, train=True, progress=False)
+    with pytest.raises(ValueError, match="test splits only"):
+        train.referent_kind(0)
+
+
+def test_evaluate_per_object_prints_and_writes_groups(tmp_path: Path, capsys) -> None:
+    torch.manual_seed(0)
+    ckpt = save_checkpoint(
+        build_model("clipunetr", "tabletop-micro", input_size=64), tmp_path / "ckpt"
+    )
+    out_json = tmp_path / "eval.json"
+    args = ["evaluate", "--checkpoint", str(ckpt), "--json", str(out_json), "--per-object"]
+    assert main([*args, "--data", "workspace:split=test,seed=3,n=3,size=64"]) == 0
+    text = capsys.readouterr().out
+    assert "per object kind" in text
+    groups = json.loads(out_json.read_text())["groups"]
+    assert sum(g["object"]["n"] for g in groups.values()) == 3

@@ -126,3 +126,20 @@ def test_sim_batch_reports_rate_reasons_and_median(capsys) -> None:
     assert out["success_rate"] == out["successes"] and out["median_steps"] == out["total_steps"]
     assert sum(out["failures"].values()) == 1 - out["successes"]
     assert out["runs"][0]["target"] in ROBOT_KINDS and out["segmenter"] == "oracle"
+    assert out["by_target"] == {out["runs"][0]["target"]: {"n": 1, "successes": out["successes"]}}
+
+
+def test_batch_summary_by_target_puts_the_worst_kind_first() -> None:
+    from services.sim.batch import summarize
+
+    def row(target: str, ok: bool) -> dict:
+        return {"target": target, "success": ok, "failure": None if ok else "target_lost",
+                "steps": 10, "converged_at": 9 if ok else None}  # fmt: skip
+
+    rows = [row("marker", False), row("marker", True), row("mug", True), row("apple", True)]
+    rows += [row("apple", True), row("knife", False)]
+    s = summarize(rows, wall_s=1.0)
+    assert list(s.by_target) == ["knife", "marker", "apple", "mug"]
+    assert s.by_target["marker"] == {"n": 2, "successes": 1}
+    assert s.by_target["apple"] == {"n": 2, "successes": 2}
+    assert s.to_json()["by_target"] == s.by_target

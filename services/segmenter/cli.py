@@ -174,6 +174,12 @@ def _register_evaluate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--figure-rows", type=int, default=6, help="rows of the figure (6)")
     p.add_argument("--batch-size", type=int, default=8, help="inference batch (8)")
     p.add_argument("--limit", type=int, default=None, help="score only the first N samples")
+    p.add_argument(
+        "--per-object",
+        action="store_true",
+        help="also score each object kind on its own (workspace test splits; in --json as "
+        "'groups'), weakest first, so a weak class shows instead of hiding in the mean",
+    )
     p.add_argument("--seed", type=int, default=0, help="prompt seed of the test protocol")
     p.add_argument("--cache", default=None, help="folder keeping rendered workspace views")
     p.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:1 ...")

@@ -22,7 +22,7 @@ import json
 import math
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -53,9 +53,26 @@ class Evaluation:
     results: dict[str, dict[str, float]]
     examples: list[Example] = field(default_factory=list)
     seconds: float = 0.0
+    #: Per referent group (e.g. object kind "marker"): that group's per-kind and overall results.
+    groups: dict[str, dict[str, dict[str, float]]] = field(default_factory=dict)
 
     def table(self) -> str:
         rows = {k: self.results[k] for k in ("overall", *SCORED_KINDS) if k in self.results}
+        return format_table(rows)
+
+    def group_table(self) -> str:
+        """One row per (group, prompt kind), worst object-prompt Sm first, so weak classes lead."""
+
+        def order(name: str) -> float:
+            sm = self.groups[name].get("object", self.groups[name]["overall"]).get("sm", 0.0)
+            return -1.0 if math.isnan(sm) else sm
+
+        rows = {
+            f"{name} {kind}": r[kind]
+            for name in sorted(self.groups, key=order)
+            for kind in SCORED_KINDS
+            if kind in (r := self.groups[name])
+        }
         return format_table(rows)
 
     def to_json(self) -> dict[str, Any]:
@@ -66,7 +83,12 @@ class Evaluation:
                 out[k] = None if isinstance(v, float) and math.isnan(v) else v
             return out
 
-        return {k: clean(v) for k, v in self.results.items()}
+        payload: dict[str, Any] = {k: clean(v) for k, v in self.results.items()}
+        if self.groups:
+            payload["groups"] = {
+                name: {k: clean(v) for k, v in r.items()} for name, r in self.groups.items()
+            }
+        return payload
 
 
 def combine(per_kind: dict[str, dict[str, float]]) -> dict[str, float]:
@@ -89,11 +111,14 @@ def evaluate_segmenter(
     limit: int | None = None,
     keep_examples: int = 0,
     progress: bool = True,
+    group_of: Callable[[int], str] | None = None,
 ) -> Evaluation:
     """Score ``segmenter.predict`` on ``samples`` (``Sample`` s), per kind and overall.
 
     ``limit`` scores only the first ``limit`` samples (pairs stay whole when it is even);
     ``keep_examples`` keeps that many predictions, alternating kinds, for :func:`save_figure`.
+    ``group_of(i)`` names sample i's group (the workspace's ``referent_kind``): each group is
+    also scored on its own, into ``Evaluation.groups``.
     Negative samples (if any) are not part of the paper's protocol and are skipped.
     """
     from tqdm import tqdm
@@ -102,17 +127,22 @@ def evaluate_segmenter(
     if n == 0:
         raise ValueError("the test set is empty")
     meters: dict[str, SODMetrics] = {}
+    group_meters: dict[str, dict[str, SODMetrics]] = {}
     examples: list[Example] = []
     start = time.perf_counter()
     bar = tqdm(total=n, desc="evaluating", unit="sample", disable=not progress, leave=False)
     with bar:
         for lo in range(0, n, batch_size):
-            batch = [samples[i] for i in range(lo, min(n, lo + batch_size))]
-            batch = [s for s in batch if s.kind in SCORED_KINDS]
+            indexed = [(i, samples[i]) for i in range(lo, min(n, lo + batch_size))]
+            indexed = [(i, s) for i, s in indexed if s.kind in SCORED_KINDS]
+            batch = [s for _, s in indexed]
             if batch:
                 preds = segmenter.predict([s.image for s in batch], [s.prompt for s in batch])
-                for s, p in zip(batch, preds, strict=True):
+                for (i, s), p in zip(indexed, preds, strict=True):
                     meters.setdefault(s.kind, SODMetrics()).step(p, s.mask)
+                    if group_of is not None:
+                        g = group_meters.setdefault(group_of(i), {})
+                        g.setdefault(s.kind, SODMetrics()).step(p, s.mask)
                     if len(examples) < keep_examples:
                         examples.append(Example(s.image, s.mask, p, s.prompt, s.kind))
             bar.update(min(n, lo + batch_size) - lo)
@@ -120,7 +150,11 @@ def evaluate_segmenter(
         raise ValueError("no object or affordance samples to score in the test set")
     per_kind = {k: meters[k].results() for k in SCORED_KINDS if k in meters}
     results = {"overall": combine(per_kind), **per_kind}
-    return Evaluation(results, examples, time.perf_counter() - start)
+    groups: dict[str, dict[str, dict[str, float]]] = {}
+    for name, gm in group_meters.items():
+        g = {k: gm[k].results() for k in SCORED_KINDS if k in gm}
+        groups[name] = {"overall": combine(g), **g}
+    return Evaluation(results, examples, time.perf_counter() - start, groups)
 
 
 def save_figure(examples: Sequence[Example], path: str | Path, title: str = "") -> Path:
@@ -186,16 +220,28 @@ def run_evaluate_command(args: argparse.Namespace) -> int:
     prerender = getattr(samples, "prerender", None)
     if prerender is not None:
         prerender()
+    group_of = None
+    if args.per_object:
+        group_of = getattr(samples, "referent_kind", None)
+        if group_of is None:
+            raise CliError(
+                f"--per-object needs a dataset that knows each referent's object kind; "
+                f"{args.data!r} does not (use a workspace: test split)"
+            )
     ev = evaluate_segmenter(
         segmenter,
         samples,
         batch_size=args.batch_size,
         limit=args.limit,
         keep_examples=args.figure_rows if args.figure else 0,
+        group_of=group_of,
     )
     h, w = segmenter.size
     print(f"checkpoint {checkpoint} ({segmenter.config.model}, native {h}x{w}) on {args.data}")
     print(ev.table())
+    if ev.groups:
+        print("\nper object kind (weakest object-prompt Sm first):")
+        print(ev.group_table())
     print(
         f"overall = mean of the object and affordance scores; {ev.results['overall']['n']} "
         f"predictions in {ev.seconds:.1f} s"

@@ -62,12 +62,30 @@ class BatchSummary:
     def success_rate(self) -> float:
         return self.successes / self.n if self.n else 0.0
 
+    @property
+    def by_target(self) -> dict[str, dict[str, int]]:
+        """Successes and scenes per target kind, lowest success rate first (ties: most scenes).
+
+        A grasp rate hides which objects fail; a segmenter that misses one class (thin markers)
+        shows up here as one bad row.
+        """
+        tally: dict[str, dict[str, int]] = {}
+        for r in self.runs:
+            t = tally.setdefault(str(r["target"]), {"n": 0, "successes": 0})
+            t["n"] += 1
+            t["successes"] += bool(r["success"])
+        order = sorted(
+            tally, key=lambda k: (tally[k]["successes"] / tally[k]["n"], -tally[k]["n"], k)
+        )
+        return {k: tally[k] for k in order}
+
     def to_json(self) -> dict[str, Any]:
         return {
             "n": self.n,
             "successes": self.successes,
             "success_rate": self.success_rate,
             "failures": self.failures,
+            "by_target": self.by_target,
             "median_steps": self.median_steps,
             "median_converged_steps": self.median_converged_steps,
             "total_steps": self.total_steps,

@@ -197,6 +197,10 @@ def run_batch_command(args: argparse.Namespace) -> int:
     else:
         print("failures: none")
     print(
+        "by target (successes/scenes, worst first): "
+        + ", ".join(f"{k} {v['successes']}/{v['n']}" for k, v in summary.by_target.items())
+    )
+    print(
         f"median steps {summary.median_steps} (to convergence: "
         f"{summary.median_converged_steps}); {summary.total_steps} steps in "
         f"{summary.wall_s:.1f} s wall ({out['steps_per_s']:.1f} steps/s)"

@@ -352,6 +352,24 @@ class WorkspaceDataset:
                     bar.update()
         return len(todo)
 
+    @staticmethod
+    def _test_referent(rv: RenderedView, rng: np.random.Generator) -> int:
+        return rv.eligible[int(rng.integers(len(rv.eligible)))]
+
+    def referent_kind(self, index: int) -> str:
+        """The object kind ("marker", "mug", ...) test sample ``index`` refers to.
+
+        Lets the evaluator score each kind of object on its own, so a weak class (thin markers,
+        say) shows instead of hiding in the mean. Test splits only: training prompts may be
+        negatives that refer to nothing.
+        """
+        if self.train:
+            raise ValueError("referent_kind is defined for test splits only (train=False)")
+        i = check_index(index, len(self), "workspace")
+        rv = self.rendered(i // 2)
+        rng = access_rng(self._rng_name, self.prompt_seed, 0, i // 2)
+        return rv.scene.object(self._test_referent(rv, rng)).kind
+
     def __getitem__(self, index: int) -> Sample:
         i = check_index(index, len(self), "workspace")
         k, which = (i, 0) if self.train else divmod(i, 2)
@@ -365,7 +383,7 @@ class WorkspaceDataset:
             )
             return Sample(image, mask_for(rv.view, ps.referent), ps.prompt, ps.kind, source_id)
         rng = access_rng(self._rng_name, self.prompt_seed, 0, k)
-        referent = rv.eligible[int(rng.integers(len(rv.eligible)))]
+        referent = self._test_referent(rv, rng)
         pair = test_prompt_samples(rv.scene, referent, rng, view=rv.view)
         ps = pair[which]
         return Sample(
