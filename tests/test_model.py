@@ -252,3 +252,16 @@ def test_model_config_round_trips_through_json() -> None:
     assert again.native_size == (96, 96) and again.context_length == 16
     assert data["model_kwargs"]["taps"] == [1, 2, 3, 4] and data["model_kwargs"]["side_outputs"]
     assert BackboneConfig.from_dict(data["backbone"]) == model.config.backbone
+
+
+def test_an_unsupported_open_clip_major_is_a_clear_error() -> None:
+    import open_clip
+
+    from services.segmenter.model.backbone import check_open_clip_version
+
+    check_open_clip_version(open_clip.__version__)  # the installed one is supported
+    check_open_clip_version("3.9.1")
+    with pytest.raises(ImportError, match=r"open_clip_torch>=3.0,<4"):
+        check_open_clip_version("4.3.0")
+    with pytest.raises(ImportError, match="needs open_clip_torch 3.x"):
+        check_open_clip_version("2.24.0")

@@ -21,6 +21,29 @@ from torch.utils.checkpoint import checkpoint
 
 from services.segmenter.model.config import BackboneConfig
 
+#: open_clip majors whose ViT internals (``transformer.batch_first``, ``resblocks``, the
+#: attention's state-dict keys) this module and the shipped weights were built against.
+SUPPORTED_OPEN_CLIP_MAJOR = 3
+
+
+def check_open_clip_version(version: str) -> None:
+    """A clear error instead of a failure deep inside the tapped forward pass.
+
+    open_clip 4 rewrote its transformer blocks (no ``batch_first``, its own attention module),
+    which the tapping loop below relies on.
+    """
+    major = int(version.split(".")[0])
+    if major != SUPPORTED_OPEN_CLIP_MAJOR:
+        raise ImportError(
+            f"open_clip_torch {version} is installed, but promptservo's CLIP backbone needs "
+            f"open_clip_torch {SUPPORTED_OPEN_CLIP_MAJOR}.x (its ViT internals changed in 4.0); "
+            f"run: pip install 'open_clip_torch>={SUPPORTED_OPEN_CLIP_MAJOR}.0,"
+            f"<{SUPPORTED_OPEN_CLIP_MAJOR + 1}'"
+        )
+
+
+check_open_clip_version(open_clip.__version__)
+
 
 @functools.lru_cache(maxsize=8)
 def _tokenizer(context_length: int) -> open_clip.SimpleTokenizer:
