@@ -352,9 +352,10 @@ class WorkspaceDataset:
                     bar.update()
         return len(todo)
 
-    @staticmethod
-    def _test_referent(rv: RenderedView, rng: np.random.Generator) -> int:
-        return rv.eligible[int(rng.integers(len(rv.eligible)))]
+    def _test_referent(self, k: int, rv: RenderedView) -> tuple[np.random.Generator, int]:
+        """View k's test-protocol generator (advanced past the pick) and its picked referent."""
+        rng = access_rng(self._rng_name, self.prompt_seed, 0, k)
+        return rng, rv.eligible[int(rng.integers(len(rv.eligible)))]
 
     def referent_kind(self, index: int) -> str:
         """The object kind ("marker", "mug", ...) test sample ``index`` refers to.
@@ -367,8 +368,8 @@ class WorkspaceDataset:
             raise ValueError("referent_kind is defined for test splits only (train=False)")
         i = check_index(index, len(self), "workspace")
         rv = self.rendered(i // 2)
-        rng = access_rng(self._rng_name, self.prompt_seed, 0, i // 2)
-        return rv.scene.object(self._test_referent(rv, rng)).kind
+        _, referent = self._test_referent(i // 2, rv)
+        return rv.scene.object(referent).kind
 
     def __getitem__(self, index: int) -> Sample:
         i = check_index(index, len(self), "workspace")
@@ -382,8 +383,7 @@ class WorkspaceDataset:
                 rv.scene, rng, self.p_negative, view=rv.view, min_pixels=self.min_pixels
             )
             return Sample(image, mask_for(rv.view, ps.referent), ps.prompt, ps.kind, source_id)
-        rng = access_rng(self._rng_name, self.prompt_seed, 0, k)
-        referent = self._test_referent(rv, rng)
+        rng, referent = self._test_referent(k, rv)
         pair = test_prompt_samples(rv.scene, referent, rng, view=rv.view)
         ps = pair[which]
         return Sample(
