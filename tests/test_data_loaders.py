@@ -186,6 +186,23 @@ def test_phrasecut_image_size_mismatch_is_reported(phrasecut_root: Path) -> None
         ds[0]
 
 
+def test_evaluate_per_object_and_grounding_need_a_workspace(
+    phrasecut_root: Path, tmp_path: Path, capsys
+) -> None:
+    """PhraseCut knows neither a referent's kind nor the other objects' masks: a clear error."""
+    from services.cli import main
+    from services.segmenter import build_model
+    from services.segmenter.checkpoint import save_checkpoint
+
+    ckpt = save_checkpoint(
+        build_model("clipunetr", "tabletop-micro", input_size=32), tmp_path / "ckpt"
+    )
+    base = ["evaluate", "--checkpoint", str(ckpt), "--data", f"phrasecut:{phrasecut_root}"]
+    for flag in ("--per-object", "--grounding"):
+        assert main([*base, flag]) != 0
+        assert f"{flag} needs a dataset" in capsys.readouterr().err
+
+
 # --------------------------------------------------------------------------------------- UMD
 
 UMD_TOOLS = (

@@ -13,7 +13,13 @@ from services.cli import main
 from services.segmenter import build_model
 from services.segmenter.checkpoint import save_checkpoint
 from services.segmenter.data.sample import Sample
-from services.segmenter.evaluate import combine, evaluate_segmenter, save_figure
+from services.segmenter.evaluate import (
+    LOCATIONS,
+    combine,
+    evaluate_segmenter,
+    locate,
+    save_figure,
+)
 from services.segmenter.metrics import RESULT_KEYS
 
 KEYS = set(RESULT_KEYS)
@@ -192,8 +198,82 @@ def test_evaluate_per_object_prints_and_writes_groups(tmp_path: Path, capsys) ->
     )
     out_json = tmp_path / "eval.json"
     args = ["evaluate", "--checkpoint", str(ckpt), "--json", str(out_json), "--per-object"]
-    assert main([*args, "--data", "workspace:split=test,seed=3,n=3,size=64"]) == 0
+    data = ["--data", "workspace:split=test,seed=3,n=3,size=64"]
+    assert main([*args, *data, "--grounding"]) == 0
     text = capsys.readouterr().out
-    assert "per object kind" in text
-    groups = json.loads(out_json.read_text())["groups"]
+    assert "per object kind" in text and "confident pixels" in text
+    payload = json.loads(out_json.read_text())
+    groups, grounding = payload["groups"], payload["grounding"]
     assert sum(g["object"]["n"] for g in groups.values()) == 3
+    assert set(grounding) == set(groups)
+    for kind in ("object", "affordance"):
+        assert sum(sum(g[kind].values()) for g in grounding.values()) == 3
+
+
+def test_locate_names_where_the_confident_pixels_lie() -> None:
+    z = np.zeros((10, 10), bool)
+    obj, part, other = z.copy(), z.copy(), z.copy()
+    obj[0:4, 0:4] = True
+    part[0:2, 0:4] = True
+    other[6:9, 6:9] = True
+    pred = np.zeros((10, 10), np.float32)
+    assert locate(pred, part, obj, [other]) == "empty"
+    pred[0:2, 0:4] = 0.9
+    assert locate(pred, part, obj, [other]) == "target"
+    pred[:] = 0
+    pred[2:4, 0:4] = 0.7  # the referred object, not the part asked for
+    assert locate(pred, part, obj, [other]) == "rest of object"
+    pred[6:9, 6:9] = 0.8  # 9 px on a distractor beat 8 on the object
+    assert locate(pred, part, obj, [other]) == "other object"
+    pred[:] = 0
+    pred[0:1, 0:4] = 0.6  # 4 px on target, 6 px on the table
+    pred[5, 0:6] = 0.6
+    assert locate(pred, part, obj, [other]) == "background"
+    pred[5, 0:6] = 0.4  # below the threshold: not counted
+    assert locate(pred, part, obj, [other]) == "target"
+
+
+def test_evaluate_tallies_grounding_per_group_and_kind() -> None:
+    samples = pair_samples(3)
+    size = samples[0].mask.shape[0]
+
+    def regions(i: int) -> tuple[np.ndarray, list[np.ndarray]]:
+        other = np.zeros((size, size), bool)
+        other[18:22, 18:22] = True
+        return samples[i - i % 2].mask, [other]
+
+    ev = evaluate_segmenter(
+        Oracle(samples),
+        samples,
+        progress=False,
+        group_of=lambda i: "mug",
+        regions_of=regions,
+    )
+    assert ev.grounding == {
+        "mug": {
+            kind: {loc: 3 if loc == "target" else 0 for loc in LOCATIONS}
+            for kind in ("object", "affordance")
+        }
+    }
+    assert ev.to_json()["grounding"] == ev.grounding
+    lines = ev.grounding_table().splitlines()
+    assert lines[1].split()[:3] == ["mug", "object", "3"] and "100%" in lines[1]
+    # An inverted map covers mostly the table; without groups the tally is under "all".
+    inv = evaluate_segmenter(
+        Oracle(samples, invert=True), samples, progress=False, regions_of=regions
+    )
+    assert inv.grounding["all"]["object"]["background"] == 3
+
+
+def test_workspace_referent_regions_hold_the_referred_object_and_the_others() -> None:
+    from services.segmenter.data.workspace import WorkspaceDataset
+
+    ds = WorkspaceDataset(seed=3, n=3, size=64, split="test", train=False, progress=False)
+    for i in range(len(ds)):
+        s = ds[i]
+        referent, others = ds.referent_regions(i)
+        assert not (s.mask & ~referent).any()  # the target (object or part) lies on the object
+        assert s.mask.any() and all(not (referent & o).any() for o in others)
+        assert len(others) == len(ds.rendered(i // 2).view.object_masks) - 1
+    with pytest.raises(ValueError, match="test splits only"):
+        WorkspaceDataset(seed=3, n=2, size=64, train=True, progress=False).referent_regions(0)

@@ -180,6 +180,14 @@ def _register_evaluate(sub: argparse._SubParsersAction) -> None:
         help="also score each object kind on its own (workspace test splits; in --json as "
         "'groups'), weakest first, so a weak class shows instead of hiding in the mean",
     )
+    p.add_argument(
+        "--grounding",
+        action="store_true",
+        help="also count where each prediction's confident pixels lie: the target, the rest of "
+        "the referred object, another object, the background, or nowhere (workspace test "
+        "splits; per object kind with --per-object; in --json as 'grounding'), which tells "
+        "grounding errors from shape errors",
+    )
     p.add_argument("--seed", type=int, default=0, help="prompt seed of the test protocol")
     p.add_argument("--cache", default=None, help="folder keeping rendered workspace views")
     p.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:1 ...")

@@ -33,6 +33,40 @@ from services.segmenter.metrics import RESULT_KEYS, SODMetrics, format_table
 
 SCORED_KINDS: tuple[str, ...] = ("object", "affordance")
 TABLE_KEYS: tuple[str, ...] = ("mae", "sm", "wfm", "maxf")
+#: Where a prediction's confident pixels can mostly lie (see :func:`locate`).
+LOCATIONS: tuple[str, ...] = ("target", "rest of object", "other object", "background", "empty")
+
+
+def locate(
+    pred: np.ndarray,
+    target: np.ndarray,
+    referent: np.ndarray,
+    others: Sequence[np.ndarray],
+    threshold: float = 0.5,
+) -> str:
+    """Where most of ``pred``'s confident pixels (>= ``threshold``) lie: one of :data:`LOCATIONS`.
+
+    ``target`` is the ground truth, ``referent`` the whole referred object (a superset of the
+    target for a part prompt), ``others`` the other objects' masks. "other object" counts the
+    single other object holding the most pixels, so a map split over distractors still reads as
+    a grounding error; "background" is what lies on no object (a map bled past a thin target);
+    "empty" is a map with no confident pixel. Ties go to the earlier location.
+    """
+    sel = np.asarray(pred) >= threshold
+    if not sel.any():
+        return "empty"
+    target, referent = target.astype(bool), referent.astype(bool) | target.astype(bool)
+    on_others = [int((sel & o).sum()) for o in others]
+    counts = {
+        "target": int((sel & target).sum()),
+        "rest of object": int((sel & referent & ~target).sum()),
+        "other object": max(on_others, default=0),
+    }
+    anywhere = referent.copy()
+    for o in others:
+        anywhere |= o.astype(bool)
+    counts["background"] = int((sel & ~anywhere).sum())
+    return max(counts, key=lambda k: counts[k])
 
 
 @dataclass
@@ -55,25 +89,48 @@ class Evaluation:
     seconds: float = 0.0
     #: Per referent group (e.g. object kind "marker"): that group's per-kind and overall results.
     groups: dict[str, dict[str, dict[str, float]]] = field(default_factory=dict)
+    #: Per group ("all" without groups), per prompt kind: how many predictions :func:`locate`
+    #: puts in each of :data:`LOCATIONS`.
+    grounding: dict[str, dict[str, dict[str, int]]] = field(default_factory=dict)
 
     def table(self) -> str:
         rows = {k: self.results[k] for k in ("overall", *SCORED_KINDS) if k in self.results}
         return format_table(rows)
 
-    def group_table(self) -> str:
-        """One row per (group, prompt kind), worst object-prompt Sm first, so weak classes lead."""
+    def weakest_first(self) -> list[str]:
+        """The groups, worst object-prompt Sm first."""
 
         def order(name: str) -> float:
             sm = self.groups[name].get("object", self.groups[name]["overall"]).get("sm", 0.0)
             return -1.0 if math.isnan(sm) else sm
 
+        return sorted(self.groups, key=order)
+
+    def group_table(self) -> str:
+        """One row per (group, prompt kind), worst object-prompt Sm first, so weak classes lead."""
         rows = {
             f"{name} {kind}": r[kind]
-            for name in sorted(self.groups, key=order)
+            for name in self.weakest_first()
             for kind in SCORED_KINDS
             if kind in (r := self.groups[name])
         }
         return format_table(rows)
+
+    def grounding_table(self) -> str:
+        """One row per (group, prompt kind): the share of predictions in each location, the
+        rows in the order of :meth:`group_table` (or by prompt kind without groups)."""
+        names = [g for g in self.weakest_first() if g in self.grounding] or list(self.grounding)
+        head = f"{'':<24}{'n':>5}" + "".join(f"{loc:>16}" for loc in LOCATIONS)
+        lines = [head]
+        for name in names:
+            for kind in SCORED_KINDS:
+                counts = self.grounding[name].get(kind)
+                if not counts:
+                    continue
+                n = sum(counts.values())
+                cells = "".join(f"{100 * counts.get(loc, 0) / n:>15.0f}%" for loc in LOCATIONS)
+                lines.append(f"{name + ' ' + kind:<24}{n:>5}{cells}")
+        return "\n".join(lines)
 
     def to_json(self) -> dict[str, Any]:
         def clean(r: dict[str, float]) -> dict[str, Any]:
@@ -88,6 +145,8 @@ class Evaluation:
             payload["groups"] = {
                 name: {k: clean(v) for k, v in r.items()} for name, r in self.groups.items()
             }
+        if self.grounding:
+            payload["grounding"] = self.grounding
         return payload
 
 
@@ -112,13 +171,16 @@ def evaluate_segmenter(
     keep_examples: int = 0,
     progress: bool = True,
     group_of: Callable[[int], str] | None = None,
+    regions_of: Callable[[int], tuple[np.ndarray, list[np.ndarray]]] | None = None,
 ) -> Evaluation:
     """Score ``segmenter.predict`` on ``samples`` (``Sample`` s), per kind and overall.
 
     ``limit`` scores only the first ``limit`` samples (pairs stay whole when it is even);
     ``keep_examples`` keeps that many predictions, alternating kinds, for :func:`save_figure`.
     ``group_of(i)`` names sample i's group (the workspace's ``referent_kind``): each group is
-    also scored on its own, into ``Evaluation.groups``.
+    also scored on its own, into ``Evaluation.groups``. ``regions_of(i)`` gives sample i's
+    referred object's mask and the other objects' (the workspace's ``referent_regions``): each
+    prediction is then :func:`locate` d and tallied into ``Evaluation.grounding``.
     Negative samples (if any) are not part of the paper's protocol and are skipped.
     """
     from tqdm import tqdm
@@ -128,6 +190,7 @@ def evaluate_segmenter(
         raise ValueError("the test set is empty")
     meters: dict[str, SODMetrics] = {}
     group_meters: dict[str, dict[str, SODMetrics]] = {}
+    grounding: dict[str, dict[str, dict[str, int]]] = {}
     examples: list[Example] = []
     start = time.perf_counter()
     bar = tqdm(total=n, desc="evaluating", unit="sample", disable=not progress, leave=False)
@@ -143,6 +206,11 @@ def evaluate_segmenter(
                     if group_of is not None:
                         g = group_meters.setdefault(group_of(i), {})
                         g.setdefault(s.kind, SODMetrics()).step(p, s.mask)
+                    if regions_of is not None:
+                        where = locate(p, s.mask, *regions_of(i))
+                        tally = grounding.setdefault(group_of(i) if group_of else "all", {})
+                        counts = tally.setdefault(s.kind, dict.fromkeys(LOCATIONS, 0))
+                        counts[where] += 1
                     if len(examples) < keep_examples:
                         examples.append(Example(s.image, s.mask, p, s.prompt, s.kind))
             bar.update(min(n, lo + batch_size) - lo)
@@ -154,7 +222,7 @@ def evaluate_segmenter(
     for name, gm in group_meters.items():
         g = {k: gm[k].results() for k in SCORED_KINDS if k in gm}
         groups[name] = {"overall": combine(g), **g}
-    return Evaluation(results, examples, time.perf_counter() - start, groups)
+    return Evaluation(results, examples, time.perf_counter() - start, groups, grounding)
 
 
 def save_figure(examples: Sequence[Example], path: str | Path, title: str = "") -> Path:
@@ -220,13 +288,20 @@ def run_evaluate_command(args: argparse.Namespace) -> int:
     prerender = getattr(samples, "prerender", None)
     if prerender is not None:
         prerender()
-    group_of = None
+    group_of = regions_of = None
     if args.per_object:
         group_of = getattr(samples, "referent_kind", None)
         if group_of is None:
             raise CliError(
                 f"--per-object needs a dataset that knows each referent's object kind; "
                 f"{args.data!r} does not (use a workspace: test split)"
+            )
+    if args.grounding:
+        regions_of = getattr(samples, "referent_regions", None)
+        if regions_of is None:
+            raise CliError(
+                f"--grounding needs a dataset that knows every object's mask; {args.data!r} "
+                f"does not (use a workspace: test split)"
             )
     ev = evaluate_segmenter(
         segmenter,
@@ -235,6 +310,7 @@ def run_evaluate_command(args: argparse.Namespace) -> int:
         limit=args.limit,
         keep_examples=args.figure_rows if args.figure else 0,
         group_of=group_of,
+        regions_of=regions_of,
     )
     h, w = segmenter.size
     print(f"checkpoint {checkpoint} ({segmenter.config.model}, native {h}x{w}) on {args.data}")
@@ -242,6 +318,9 @@ def run_evaluate_command(args: argparse.Namespace) -> int:
     if ev.groups:
         print("\nper object kind (weakest object-prompt Sm first):")
         print(ev.group_table())
+    if ev.grounding:
+        print("\nwhere each prediction's confident pixels (>= 0.5) mostly lie:")
+        print(ev.grounding_table())
     print(
         f"overall = mean of the object and affordance scores; {ev.results['overall']['n']} "
         f"predictions in {ev.seconds:.1f} s"

@@ -357,19 +357,36 @@ class WorkspaceDataset:
         rng = access_rng(self._rng_name, self.prompt_seed, 0, k)
         return rng, rv.eligible[int(rng.integers(len(rv.eligible)))]
 
+    def _test_view(self, index: int, what: str) -> tuple[RenderedView, int]:
+        """Test sample ``index``'s view and referent object id (test splits only: training
+        prompts may be negatives that refer to nothing)."""
+        if self.train:
+            raise ValueError(f"{what} is defined for test splits only (train=False)")
+        i = check_index(index, len(self), "workspace")
+        rv = self.rendered(i // 2)
+        return rv, self._test_referent(i // 2, rv)[1]
+
     def referent_kind(self, index: int) -> str:
         """The object kind ("marker", "mug", ...) test sample ``index`` refers to.
 
         Lets the evaluator score each kind of object on its own, so a weak class (thin markers,
-        say) shows instead of hiding in the mean. Test splits only: training prompts may be
-        negatives that refer to nothing.
+        say) shows instead of hiding in the mean.
         """
-        if self.train:
-            raise ValueError("referent_kind is defined for test splits only (train=False)")
-        i = check_index(index, len(self), "workspace")
-        rv = self.rendered(i // 2)
-        _, referent = self._test_referent(i // 2, rv)
+        rv, referent = self._test_view(index, "referent_kind")
         return rv.scene.object(referent).kind
+
+    def referent_regions(self, index: int) -> tuple[np.ndarray, list[np.ndarray]]:
+        """The visible mask of the object test sample ``index`` refers to (the whole object, also
+        for a part prompt) and those of the view's other objects.
+
+        Lets the evaluator tell a prediction on the wrong object (grounding) from one on the
+        right object with the wrong shape.
+        """
+        rv, referent = self._test_view(index, "referent_regions")
+        masks = rv.view.object_masks
+        h, w = rv.view.labels.shape
+        others = [m for oid, m in masks.items() if oid != referent]
+        return masks.get(referent, np.zeros((h, w), bool)), others
 
     def __getitem__(self, index: int) -> Sample:
         i = check_index(index, len(self), "workspace")
