@@ -288,21 +288,25 @@ def run_evaluate_command(args: argparse.Namespace) -> int:
     prerender = getattr(samples, "prerender", None)
     if prerender is not None:
         prerender()
-    group_of = regions_of = None
-    if args.per_object:
-        group_of = getattr(samples, "referent_kind", None)
-        if group_of is None:
+
+    def needs(flag: str, method: str, what: str) -> Any:
+        """The dataset's ``method`` that ``flag`` needs, or a clear error."""
+        found = getattr(samples, method, None)
+        if found is None:
             raise CliError(
-                f"--per-object needs a dataset that knows each referent's object kind; "
-                f"{args.data!r} does not (use a workspace: test split)"
+                f"{flag} needs a dataset that knows {what}; {args.data!r} does not (use a "
+                f"workspace: test split)"
             )
-    if args.grounding:
-        regions_of = getattr(samples, "referent_regions", None)
-        if regions_of is None:
-            raise CliError(
-                f"--grounding needs a dataset that knows every object's mask; {args.data!r} "
-                f"does not (use a workspace: test split)"
-            )
+        return found
+
+    group_of = (
+        needs("--per-object", "referent_kind", "each referent's object kind")
+        if args.per_object
+        else None
+    )
+    regions_of = (
+        needs("--grounding", "referent_regions", "every object's mask") if args.grounding else None
+    )
     ev = evaluate_segmenter(
         segmenter,
         samples,
