@@ -229,6 +229,36 @@ def test_train_command_on_a_rendered_workspace(tmp_path: Path, capsys) -> None:
     assert (out / "state" / "latest.pt").is_file()
 
 
+def test_a_workspace_set_is_rendered_in_as_many_processes_as_workers(
+    tmp_path: Path, monkeypatch
+) -> None:
+    from services.segmenter.data.workspace import WorkspaceDataset
+    from services.segmenter.train.distributed import DistInfo
+    from services.segmenter.train.loop import build_datasets
+
+    calls: list[int] = []
+    real = WorkspaceDataset.prerender
+
+    def spy(self: WorkspaceDataset, processes: int = 1, progress: bool | None = None) -> int:
+        calls.append(processes)
+        return real(self, processes=processes, progress=progress)
+
+    monkeypatch.setattr(WorkspaceDataset, "prerender", spy)
+    cfg = tiny_config(
+        tmp_path,
+        data="workspace:seed=0,n=4,size=48",
+        val="workspace:split=test,seed=9,n=2,size=48",
+        cache=str(tmp_path / "cache"),
+        workers=2,
+    )
+    train_ds, val_ds = build_datasets(cfg, None, DistInfo())
+    assert calls == [2, 2]
+    assert all(train_ds.store.done(k) for k in range(4)) and val_ds.store.done(1)
+    # Rendered in worker processes or not, a view is the same.
+    fresh = WorkspaceDataset(seed=0, n=4, size=48, train=True, progress=False)
+    assert np.array_equal(fresh.rendered(3).view.image, train_ds.rendered(3).view.image)
+
+
 def test_float16_export_halves_the_weights_and_loads_as_float32(tmp_path: Path) -> None:
     from services.segmenter.checkpoint import load_checkpoint, save_checkpoint
     from services.segmenter.train.export import main as export_main

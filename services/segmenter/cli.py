@@ -109,7 +109,13 @@ def _register_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--weight-decay", type=float, default=1e-4, help="AdamW weight decay")
     p.add_argument("--loss", choices=("hybrid", "bce"), default="hybrid", help="loss (hybrid)")
     p.add_argument("--input-size", type=int, default=None, help="native input size in pixels")
-    p.add_argument("--workers", type=int, default=0, help="DataLoader worker processes")
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=0,
+        help="DataLoader worker processes; a workspace set not yet in --cache is also rendered "
+        "in this many processes before training",
+    )
     p.add_argument("--seed", type=int, default=0, help="seed of init, samples and prompts")
     p.add_argument(
         "--amp",
