@@ -203,12 +203,13 @@ def evaluate_segmenter(
                 preds = segmenter.predict([s.image for s in batch], [s.prompt for s in batch])
                 for (i, s), p in zip(indexed, preds, strict=True):
                     meters.setdefault(s.kind, SODMetrics()).step(p, s.mask)
+                    group = group_of(i) if group_of is not None else "all"
                     if group_of is not None:
-                        g = group_meters.setdefault(group_of(i), {})
+                        g = group_meters.setdefault(group, {})
                         g.setdefault(s.kind, SODMetrics()).step(p, s.mask)
                     if regions_of is not None:
                         where = locate(p, s.mask, *regions_of(i))
-                        tally = grounding.setdefault(group_of(i) if group_of else "all", {})
+                        tally = grounding.setdefault(group, {})
                         counts = tally.setdefault(s.kind, dict.fromkeys(LOCATIONS, 0))
                         counts[where] += 1
                     if len(examples) < keep_examples:

@@ -122,7 +122,8 @@ def latest_state(out: str | Path) -> Path | None:
 def build_datasets(cfg: TrainConfig, model: Any, info: D.DistInfo) -> tuple[Any, Any | None]:
     """The train (and validation) ``Sample`` datasets a config names; rank 0 renders first, in
     as many processes as the config has DataLoader workers (the cores a user set aside for data;
-    one process renders 20-50 views/s, so a 100,000-view GPU set would take an hour in one)."""
+    one process renders about 20 views/s at 160 px here, so a 100,000-view GPU set would take
+    over an hour in one)."""
     from services.segmenter.data.spec import open_dataset
 
     def open_one(spec: str, train: bool) -> Any:
