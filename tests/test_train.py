@@ -251,7 +251,7 @@ def test_a_workspace_set_is_rendered_in_as_many_processes_as_workers(
         cache=str(tmp_path / "cache"),
         workers=2,
     )
-    train_ds, val_ds = build_datasets(cfg, None, DistInfo())
+    train_ds, val_ds = build_datasets(cfg, DistInfo())
     assert calls == [2, 2]
     assert all(train_ds.store.done(k) for k in range(4)) and val_ds.store.done(1)
     # Rendered in worker processes or not, a view is the same.

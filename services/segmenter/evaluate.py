@@ -47,25 +47,25 @@ def locate(
     """Where most of ``pred``'s confident pixels (>= ``threshold``) lie: one of :data:`LOCATIONS`.
 
     ``target`` is the ground truth, ``referent`` the whole referred object (a superset of the
-    target for a part prompt), ``others`` the other objects' masks. "other object" counts the
-    single other object holding the most pixels, so a map split over distractors still reads as
-    a grounding error; "background" is what lies on no object (a map bled past a thin target);
-    "empty" is a map with no confident pixel. Ties go to the earlier location.
+    target for a part prompt), ``others`` the other objects' masks, disjoint from it and from
+    each other as the renderer's labels are. "other object" counts the single other object
+    holding the most pixels, so a map split over distractors still reads as a grounding error;
+    "background" is what lies on no object (a map bled past a thin target); "empty" is a map
+    with no confident pixel. Ties go to the earlier location.
     """
     sel = np.asarray(pred) >= threshold
     if not sel.any():
         return "empty"
-    target, referent = target.astype(bool), referent.astype(bool) | target.astype(bool)
+    target = target.astype(bool)
+    on_target = int((sel & target).sum())
+    on_referent = int((sel & (referent.astype(bool) | target)).sum())
     on_others = [int((sel & o).sum()) for o in others]
     counts = {
-        "target": int((sel & target).sum()),
-        "rest of object": int((sel & referent & ~target).sum()),
+        "target": on_target,
+        "rest of object": on_referent - on_target,
         "other object": max(on_others, default=0),
+        "background": int(sel.sum()) - on_referent - sum(on_others),
     }
-    anywhere = referent.copy()
-    for o in others:
-        anywhere |= o.astype(bool)
-    counts["background"] = int((sel & ~anywhere).sum())
     return max(counts, key=lambda k: counts[k])
 
 

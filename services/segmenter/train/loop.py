@@ -119,7 +119,7 @@ def latest_state(out: str | Path) -> Path | None:
     return path if path.is_file() else None
 
 
-def build_datasets(cfg: TrainConfig, model: Any, info: D.DistInfo) -> tuple[Any, Any | None]:
+def build_datasets(cfg: TrainConfig, info: D.DistInfo) -> tuple[Any, Any | None]:
     """The train (and validation) ``Sample`` datasets a config names; rank 0 renders first, in
     as many processes as the config has DataLoader workers (the cores a user set aside for data;
     one process renders about 20 views/s at 160 px here, so a 100,000-view GPU set would take
@@ -248,7 +248,7 @@ def train(
 
         freeze_text_tower(model.backbone.clip)
     if train_data is None:
-        train_data, val_data = build_datasets(cfg, model, info)
+        train_data, val_data = build_datasets(cfg, info)
     elif cfg.val and val_data is None:
         raise ValueError("cfg.val is set but no val_data was given with train_data")
 
