@@ -22,7 +22,7 @@ from services.segmenter.inference import Segmenter, default_model_dir
 
 
 def frames(size: tuple[int, int], n: int, seed: int = 0) -> list[np.ndarray]:
-    from services.sim.world import render_sample
+    from services.world import render_sample
 
     rng = np.random.default_rng(seed)
     return [render_sample(rng, size)[0].image for _ in range(min(n, 8))]

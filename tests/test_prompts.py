@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from services.sim.world import (
+from services.world import (
     AFFORDANCE_TEMPLATES,
     UMD_AFFORDANCES,
     CameraPose,
@@ -27,8 +27,8 @@ from services.sim.world import (
     sample_scene,
     sample_training_prompt,
 )
-from services.sim.world import test_prompt_samples as protocol_samples
-from services.sim.world import test_prompts as protocol_prompts
+from services.world import test_prompt_samples as protocol_samples
+from services.world import test_prompts as protocol_prompts
 
 TABLE = Table(texture="plain", seed=2)
 

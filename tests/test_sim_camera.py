@@ -10,7 +10,7 @@ import pytest
 from services.composer import Heuristics, extract_features
 from services.sim.camera_rig import CameraMount, EyeInHandCamera
 from services.sim.image_model import TargetModel, clip_to_rect, polygon_moments
-from services.sim.world import Scene, SceneObject
+from services.world import Scene, SceneObject
 
 POSES = [(0.45, 0.3, math.pi / 2), (0.2, 0.45, 0.3), (0.7, 0.1, -2.6), (0.5, 0.5, math.pi)]
 

@@ -14,7 +14,7 @@ from services.sim import cli as sim_cli
 from services.sim.loop import LoopConfig, OracleSegmenter, run_grasp
 from services.sim.scenes import sample_grasp_scene
 from services.sim.task import FAILURES
-from services.sim.world import ROBOT_KINDS
+from services.world import ROBOT_KINDS
 
 SEED, TARGET = 6, "lemon"  # a short grasp: ~16 Broyden steps
 WALL_KEYS = ("wall_s", "steps_per_s")

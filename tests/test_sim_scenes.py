@@ -24,7 +24,7 @@ from services.sim.scenes import (
     sample_start_pose,
 )
 from services.sim.task import FAILURES, GraspTask, Phase, TaskConfig, select_constraints
-from services.sim.world import ROBOT_KINDS, SceneError
+from services.world import ROBOT_KINDS, SceneError
 
 
 @pytest.fixture(scope="module")

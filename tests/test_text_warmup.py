@@ -35,7 +35,7 @@ def test_prompt_pool_labels_name_the_referent_and_are_deterministic() -> None:
     for prompt, (k, c, p) in zip(a.prompts, a.labels, strict=True):
         kind, colour, part = vocab.kinds[k], vocab.colours[c], vocab.parts[p]
         # Every label is one the catalogue allows for that kind.
-        from services.sim.world.catalogue import KINDS
+        from services.world.catalogue import KINDS
 
         assert colour in KINDS[kind].colours
         assert part == WHOLE or part in {s.name for s in KINDS[kind].parts}

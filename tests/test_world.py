@@ -12,7 +12,7 @@ import time
 import numpy as np
 import pytest
 
-from services.sim.world import (
+from services.world import (
     KINDS,
     CameraPose,
     Lighting,
@@ -32,7 +32,7 @@ from services.sim.world import (
     scene_to_json,
     unproject,
 )
-from services.sim.world.shapes import N_VARIANTS
+from services.world.shapes import N_VARIANTS
 
 PLAIN = Table(texture="plain", colour=(0.8, 0.8, 0.78), colour2=(0.7, 0.7, 0.68), seed=1)
 
@@ -387,7 +387,7 @@ def test_sample_scene_counts_kinds_and_placement() -> None:
 
 def test_world_imports_neither_torch_nor_pymunk() -> None:
     code = (
-        "import sys, services.sim.world, services.sim.world.dataset, services.sim.cli; "
+        "import sys, services.world, services.world.dataset, services.sim.cli; "
         "print(sorted(m for m in ('torch', 'pymunk') if m in sys.modules))"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
@@ -396,7 +396,7 @@ def test_world_imports_neither_torch_nor_pymunk() -> None:
 
 def test_renders_match_across_processes() -> None:
     code = (
-        "import hashlib, numpy as np; from services.sim.world import render_sample; "
+        "import hashlib, numpy as np; from services.world import render_sample; "
         "v, s, c = render_sample(np.random.default_rng(21), (64, 64)); "
         "print(hashlib.sha256(v.image.tobytes() + v.labels.tobytes()).hexdigest())"
     )

@@ -21,6 +21,7 @@ from typing import Final
 __all__ = [
     "ALIVE",
     "INFO",
+    "ORACLE",
     "PREFIX",
     "ROBOTS",
     "SEGMENT",
@@ -35,6 +36,7 @@ __all__ = [
     "info_pattern",
     "joints_key",
     "mask_key",
+    "oracle_key",
     "parse_alive_key",
     "parse_info_key",
     "parse_robot_key",
@@ -54,6 +56,7 @@ ROBOTS: Final = f"{PREFIX}/robots"
 ALIVE: Final = f"{PREFIX}/alive"
 SEGMENT: Final = f"{PREFIX}/segment"
 INFO: Final = f"{PREFIX}/info"
+ORACLE: Final = f"{PREFIX}/oracle"
 
 TOPICS: Final[tuple[str, ...]] = (
     "camera",
@@ -221,6 +224,12 @@ def parse_segment_key(key: object) -> str:
     if not rest or "/" in rest:
         raise ValueError(f"{text!r} is not a key of the form {SEGMENT}/<instance>")
     return validate_id(rest, "instance id")
+
+
+def oracle_key(robot: str) -> str:
+    """``promptservo/oracle/<robot>``: the simulator's ground-truth segmentation queryable of one
+    robot (``segmenter --oracle``; debugging only)."""
+    return f"{ORACLE}/{validate_id(robot)}"
 
 
 def info_key(service: str, instance: str) -> str:

@@ -19,7 +19,7 @@ Bus wiring:
   own thread, sharing the model with the main loop under a lock (:func:`serve_segment`).
 
 ``--oracle`` replaces the model with the simulator's ground truth
-(:mod:`services.sim.oracle`), for debugging the pipeline and the controller only.
+(key :func:`services.bus.keys.oracle_key`; the sim answers it), for debugging the pipeline and the controller only.
 
 """
 
@@ -225,8 +225,8 @@ def model_predictor(checkpoint: str | None, device: str, batch_size: int) -> Pre
 
 
 def oracle_predictor(session: object, timeout: float = 2.0) -> Predictor:
-    """Ground truth from the simulator, one request per frame (see :mod:`services.sim.oracle`)."""
-    from services.sim.oracle import oracle_key
+    """Ground truth from the simulator, one request per frame (the sim answers :func:`services.bus.keys.oracle_key`)."""
+    from services.bus.keys import oracle_key
 
     def predict(frames: list[CameraFrame], prompts: list[str]) -> list[np.ndarray]:
         out = []

@@ -23,7 +23,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from services.composer.constraints import Heuristics
-from services.sim.world.camera import (
+from services.world.camera import (
     DEFAULT_FOV_DEG,
     MAX_TILT,
     CameraPose,
@@ -31,8 +31,8 @@ from services.sim.world.camera import (
     project,
     unproject,
 )
-from services.sim.world.render import RenderEffects, View, render_view
-from services.sim.world.scene import Scene
+from services.world.render import RenderEffects, View, render_view
+from services.world.scene import Scene
 
 __all__ = ["CameraMount", "EyeInHandCamera"]
 

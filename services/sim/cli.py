@@ -9,7 +9,7 @@ from services.cli import subcommand_group
 
 
 def _data_render(args: argparse.Namespace) -> int:
-    from services.sim.world.dataset import run_data_render_command
+    from services.world.dataset import run_data_render_command
 
     return run_data_render_command(args)
 

@@ -15,7 +15,7 @@ from typing import Any
 from services.cli import CliError
 from services.sim.loop import LoopConfig, ModelSegmenter, OracleSegmenter, SegmentFn
 from services.sim.task import TaskConfig
-from services.sim.world.scene import SceneError
+from services.world.scene import SceneError
 
 __all__ = [
     "load_segment_fn",

@@ -23,8 +23,8 @@ from services.composer.constraints import Composition, Heuristics, compose_featu
 from services.composer.features import Features, TargetNotFound, canonical_direction
 from services.sim.arm import ArmGeometry, forward_kinematics
 from services.sim.camera_rig import EyeInHandCamera
-from services.sim.world.scene import SceneObject
-from services.sim.world.shapes import get_geometry
+from services.world.scene import SceneObject
+from services.world.shapes import get_geometry
 
 __all__ = [
     "TargetModel",

@@ -30,10 +30,10 @@ from services.sim.image_model import TargetModel, analytic_jacobian
 from services.sim.physics import ArmPhysics
 from services.sim.scenes import MASSES, GraspScene, _rng_for, sample_start_pose
 from services.sim.task import GraspTask, Phase, TaskConfig, select_constraints
-from services.sim.world.prompts import prompt_for_target
-from services.sim.world.render import View
-from services.sim.world.scene import Scene, SceneError, SceneObject
-from services.sim.world.shapes import get_geometry
+from services.world.prompts import prompt_for_target
+from services.world.render import View
+from services.world.scene import Scene, SceneError, SceneObject
+from services.world.shapes import get_geometry
 
 __all__ = [
     "Frame",

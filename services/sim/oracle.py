@@ -15,20 +15,13 @@ from __future__ import annotations
 
 import threading
 from collections import OrderedDict
-from typing import Final, Generic, TypeVar
+from typing import Generic, TypeVar
 
-from services.bus import keys
+from services.bus.keys import ORACLE, oracle_key
 
 __all__ = ["ORACLE", "FrameCache", "oracle_key"]
 
-ORACLE: Final = f"{keys.PREFIX}/oracle"
-
 T = TypeVar("T")
-
-
-def oracle_key(robot: str) -> str:
-    """``promptservo/oracle/<robot>``: the ground-truth segmentation queryable of one robot."""
-    return f"{ORACLE}/{keys.validate_id(robot)}"
 
 
 class FrameCache(Generic[T]):

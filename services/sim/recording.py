@@ -19,9 +19,9 @@ from numpy.typing import NDArray
 
 from services.composer.overlay import draw_overlay
 from services.sim.loop import Frame, GraspRun
-from services.sim.world.camera import CameraPose, homography, project
-from services.sim.world.render import render_view
-from services.sim.world.scene import Scene, Table
+from services.world.camera import CameraPose, homography, project
+from services.world.render import render_view
+from services.world.scene import Scene, Table
 
 __all__ = ["TopView", "VideoRecorder", "compose_frame", "plot_errors"]
 

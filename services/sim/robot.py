@@ -52,9 +52,9 @@ from services.sim.oracle import FrameCache
 from services.sim.physics import GripperError
 from services.sim.scenes import GraspScene, _rng_for, sample_start_pose
 from services.sim.task import GraspTask, Phase
-from services.sim.world.catalogue import KINDS
-from services.sim.world.render import View
-from services.sim.world.scene import Scene
+from services.world.catalogue import KINDS
+from services.world.render import View
+from services.world.scene import Scene
 
 __all__ = ["Capture", "SimRobot", "TaskRun", "resolve_target"]
 

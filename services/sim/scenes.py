@@ -1,6 +1,6 @@
 """Grasp scenes: the paper's robot objects on the table plus the arm's start pose.
 
-A grasp scene is a world :class:`~services.sim.world.Scene` (what the camera renders) plus the
+A grasp scene is a world :class:`~services.world.Scene` (what the camera renders) plus the
 initial joint angles. It comes from ``seed:S`` (random, reproducible) or from a JSON file::
 
     {"objects": [{"kind": "banana", "colour": "yellow", "pose": [0.45, 0.38, 0.3]},
@@ -11,7 +11,7 @@ initial joint angles. It comes from ``seed:S`` (random, reproducible) or from a 
 
 Objects take ``pose: [x, y, theta]`` or ``x``, ``y``, ``theta``; ``id`` defaults to the list
 index and ``scale`` / ``variant`` as in the world's scene JSON. Everything is validated with a
-:class:`~services.sim.world.SceneError` that names the field and the fix, including objects
+:class:`~services.world.SceneError` that names the field and the fix, including objects
 that overlap (physics cannot start from interpenetration) and joint angles beyond the limits.
 
 A seed scene holds 3-6 distinct kinds of the paper's robot objects (apple, pepper, lemon,
@@ -40,9 +40,9 @@ from numpy.typing import NDArray
 from services.sim.arm import ArmGeometry, IKError, inverse_kinematics, wrap_angle
 from services.sim.camera_rig import EyeInHandCamera
 from services.sim.image_model import polygon_moments
-from services.sim.world.camera import homography, unproject
-from services.sim.world.catalogue import KINDS, ROBOT_KINDS
-from services.sim.world.scene import (
+from services.world.camera import homography, unproject
+from services.world.catalogue import KINDS, ROBOT_KINDS
+from services.world.scene import (
     Scene,
     SceneError,
     SceneObject,
@@ -51,7 +51,7 @@ from services.sim.world.scene import (
     scene_from_dict,
     scene_to_dict,
 )
-from services.sim.world.shapes import N_VARIANTS, get_geometry
+from services.world.shapes import N_VARIANTS, get_geometry
 
 __all__ = [
     "MASSES",

@@ -186,7 +186,7 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
     from services.sim.oracle import oracle_key
     from services.sim.robot import SimRobot
     from services.sim.scenes import load_grasp_scene
-    from services.sim.world.scene import SceneError
+    from services.world.scene import SceneError
 
     if args.robots < 1:
         raise SystemExit("sim: --robots must be >= 1")

@@ -44,7 +44,7 @@ class SpecError(ValueError):
 
 @dataclass(frozen=True)
 class WorkspaceSpec:
-    """Procedural tabletop views rendered by ``services.sim.world`` (seed and count fixed)."""
+    """Procedural tabletop views rendered by ``services.world`` (seed and count fixed)."""
 
     seed: int
     n: int

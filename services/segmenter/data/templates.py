@@ -2,7 +2,7 @@
 
 CLIPSeg-style wrappers ("a photo of a {}.") are applied to PhraseCut phrases at training time
 so a model sees both bare referring expressions and the caption-like text CLIP was trained on.
-UMD and workspace prompts come from the world's templates (``services.sim.world.prompts``).
+UMD and workspace prompts come from the world's templates (``services.world.prompts``).
 """
 
 from __future__ import annotations

@@ -10,7 +10,7 @@ Layout under ROOT (either the ``part-affordance-dataset`` folder or its parent):
 The paper re-annotates UMD with 39 prompt templates. Here each frame offers these prompts:
 an object-oriented prompt for the whole tool (mask = every non-zero label) and, for each
 affordance label present, an affordance-enriched prompt (mask = that label). Both come from the
-world's templates over the category name (``services.sim.world.prompts.object_prompt_for`` and
+world's templates over the category name (``services.world.prompts.object_prompt_for`` and
 ``affordance_prompt_for``), so simulated and real data share one prompt vocabulary.
 
 Training: each access picks the kind 50/50 (so both kinds that the test averages are equally
@@ -157,13 +157,13 @@ def deterministic_split(folders: list[str]) -> dict[str, str]:
 
 
 def _object_prompt(category: str, rng: np.random.Generator) -> str:
-    from services.sim.world.prompts import object_prompt_for
+    from services.world.prompts import object_prompt_for
 
     return object_prompt_for(DISPLAY_NAMES.get(category, category), rng)
 
 
 def _affordance_prompt(category: str, affordance: str, rng: np.random.Generator) -> str:
-    from services.sim.world.prompts import affordance_prompt_for
+    from services.world.prompts import affordance_prompt_for
 
     return affordance_prompt_for(DISPLAY_NAMES.get(category, category), affordance, rng)
 

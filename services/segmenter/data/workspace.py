@@ -1,4 +1,4 @@
-"""The procedural workspace dataset: tabletop views rendered by ``services.sim.world``.
+"""The procedural workspace dataset: tabletop views rendered by ``services.world``.
 
 View k of ``workspace:seed=S,n=N,split=P`` is a pure function of (S, P, k): a random scene,
 camera and image-level randomisation from ``render_sample``. A view is kept only if at least
@@ -39,7 +39,7 @@ import numpy as np
 from tqdm import tqdm
 
 from services.segmenter.data.sample import Sample, access_rng, check_index
-from services.sim.world import (
+from services.world import (
     CameraPose,
     Scene,
     View,
@@ -144,7 +144,7 @@ def _render_job(args: tuple[int, str, int, int, float]) -> tuple[int, RenderedVi
 
 def world_fingerprint() -> str:
     """A hash of the world package's source: part of the cache key, so renders never go stale."""
-    import services.sim.world as world
+    import services.world as world
 
     h = hashlib.blake2b(digest_size=8)
     for path in sorted(Path(world.__file__).parent.glob("*.py")):

@@ -48,7 +48,7 @@ class ReferentVocab:
 
     @classmethod
     def from_world(cls) -> ReferentVocab:
-        from services.sim.world.catalogue import KINDS
+        from services.world.catalogue import KINDS
 
         colours = sorted({c for k in KINDS.values() for c in k.colours})
         parts = sorted({p.name for k in KINDS.values() for p in k.parts} | {WHOLE})
@@ -77,8 +77,8 @@ def sample_prompt_pool(
     n: int, seed: int, vocab: ReferentVocab, prompts_per_scene: int = 16
 ) -> PromptPool:
     """``n`` positive training prompts from random scenes, as the workspace data draws them."""
-    from services.sim.world.prompts import sample_training_prompt
-    from services.sim.world.scene import sample_scene
+    from services.world.prompts import sample_training_prompt
+    from services.world.scene import sample_scene
 
     if n < 1 or prompts_per_scene < 1:
         raise ValueError(f"need n >= 1 and prompts_per_scene >= 1, got {n}, {prompts_per_scene}")

@@ -21,7 +21,7 @@ from functools import cached_property
 import cv2
 import numpy as np
 
-from services.sim.world.camera import (
+from services.world.camera import (
     DEFAULT_FOV_DEG,
     CameraPose,
     focal_px,
@@ -30,9 +30,9 @@ from services.sim.world.camera import (
     rotation,
     unproject,
 )
-from services.sim.world.scene import Scene, SceneObject, sample_scene
-from services.sim.world.shapes import TEXEL, Geometry, get_geometry
-from services.sim.world.textures import PATTERN_VARIANTS, TABLE_MARGIN, table_pattern
+from services.world.scene import Scene, SceneObject, sample_scene
+from services.world.shapes import TEXEL, Geometry, get_geometry
+from services.world.textures import PATTERN_VARIANTS, TABLE_MARGIN, table_pattern
 
 __all__ = [
     "CameraPose",

@@ -16,9 +16,9 @@ from typing import Any
 import cv2
 import numpy as np
 
-from services.sim.world.catalogue import KINDS, get_kind
-from services.sim.world.shapes import N_VARIANTS, get_geometry
-from services.sim.world.textures import TABLE_TEXTURES
+from services.world.catalogue import KINDS, get_kind
+from services.world.shapes import N_VARIANTS, get_geometry
+from services.world.textures import TABLE_TEXTURES
 
 SCENE_FORMAT_VERSION = 1
 RGBf = tuple[float, float, float]

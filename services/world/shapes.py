@@ -19,8 +19,8 @@ from functools import lru_cache
 import cv2
 import numpy as np
 
-from services.sim.world.catalogue import ObjectKind, PartSpec, get_kind
-from services.sim.world.textures import fbm, stable_seed
+from services.world.catalogue import ObjectKind, PartSpec, get_kind
+from services.world.textures import fbm, stable_seed
 
 #: Sprite texel (m): 0.4 mm keeps a 224 px close-up of an apple sharp and sprites small.
 TEXEL = 0.0004

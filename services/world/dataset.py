@@ -22,16 +22,16 @@ from typing import Any
 import cv2
 import numpy as np
 
-from services.sim.world.catalogue import get_kind
-from services.sim.world.prompts import (
+from services.world.catalogue import get_kind
+from services.world.prompts import (
     affordance_prompts,
     mask_for,
     object_prompts,
     sample_training_prompt,
     test_prompt_samples,
 )
-from services.sim.world.render import render_sample
-from services.sim.world.scene import scene_to_dict
+from services.world.render import render_sample
+from services.world.scene import scene_to_dict
 
 META_FORMAT = "promptservo-world-render"
 META_VERSION = 1

@@ -5,8 +5,8 @@ The simulator's eye-in-hand camera and the segmenter's synthetic training data b
 through :func:`render_view`, so the camera sees the world the model was trained on.
 """
 
-from services.sim.world.camera import DEFAULT_FOV_DEG, CameraPose, homography, project, unproject
-from services.sim.world.catalogue import (
+from services.world.camera import DEFAULT_FOV_DEG, CameraPose, homography, project, unproject
+from services.world.catalogue import (
     AFFORDANCES,
     KIND_NAMES,
     KINDS,
@@ -17,7 +17,7 @@ from services.sim.world.catalogue import (
     PartSpec,
     get_kind,
 )
-from services.sim.world.prompts import (
+from services.world.prompts import (
     AFFORDANCE_TEMPLATES,
     PromptSample,
     Referent,
@@ -32,14 +32,14 @@ from services.sim.world.prompts import (
     test_prompt_samples,
     test_prompts,
 )
-from services.sim.world.render import (
+from services.world.render import (
     RenderEffects,
     View,
     render_sample,
     render_view,
     sample_camera,
 )
-from services.sim.world.scene import (
+from services.world.scene import (
     Lighting,
     Scene,
     SceneError,
@@ -49,7 +49,7 @@ from services.sim.world.scene import (
     scene_from_json,
     scene_to_json,
 )
-from services.sim.world.shapes import Geometry, get_geometry
+from services.world.shapes import Geometry, get_geometry
 
 __all__ = [
     "AFFORDANCES",

@@ -23,9 +23,9 @@ from typing import Literal, NamedTuple
 
 import numpy as np
 
-from services.sim.world.catalogue import AFFORDANCES, KINDS, ObjectKind, PartSpec, get_kind
-from services.sim.world.render import View
-from services.sim.world.scene import Scene, SceneObject
+from services.world.catalogue import AFFORDANCES, KINDS, ObjectKind, PartSpec, get_kind
+from services.world.render import View
+from services.world.scene import Scene, SceneObject
 
 PromptKind = Literal["object", "affordance", "negative"]
 
