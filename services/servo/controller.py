@@ -32,13 +32,7 @@ import numpy as np
 
 from services.servo.broyden import broyden_update, condition_number, jacobian_from_probes
 from services.servo.config import AdaptiveGain, ControllerConfig
-from services.servo.core import (
-    Command,
-    ControllerState,
-    Diagnostics,
-    _ServoCore,
-    dls_solve,
-)
+from services.servo.core import Command, ControllerState, Diagnostics, _ServoCore, dls_solve
 
 __all__ = [
     "AdaptiveGain",

@@ -16,13 +16,7 @@ import numpy as np
 import pymunk
 from numpy.typing import ArrayLike, NDArray
 
-from services.sim.arm import (
-    ArmGeometry,
-    Elbow,
-    IKError,
-    inverse_kinematics,
-    wrap_angle,
-)
+from services.sim.arm import ArmGeometry, Elbow, IKError, inverse_kinematics, wrap_angle
 from services.sim.physics.common import (
     FILTER_GRIPPER_RAISED,
     FILTER_LINK,

@@ -12,19 +12,8 @@ from collections.abc import Callable
 import cv2
 import numpy as np
 
-from services.world.shapes.build import (
-    Material,
-    _Build,
-    _c,
-    _smooth,
-)
-from services.world.shapes.outline import (
-    _normals,
-    capped_ribbon,
-    ellipse,
-    radial,
-    rotate,
-)
+from services.world.shapes.build import Material, _Build, _c, _smooth
+from services.world.shapes.outline import _normals, capped_ribbon, ellipse, radial, rotate
 from services.world.textures import fbm
 
 

@@ -10,21 +10,8 @@ from collections.abc import Callable
 
 import numpy as np
 
-from services.world.shapes.build import (
-    Material,
-    _Build,
-    _c,
-    _paint_steel,
-    _paint_wood,
-    _smooth,
-)
-from services.world.shapes.outline import (
-    capped_ribbon,
-    circle,
-    ellipse,
-    ribbon,
-    rounded_box,
-)
+from services.world.shapes.build import Material, _Build, _c, _paint_steel, _paint_wood, _smooth
+from services.world.shapes.outline import capped_ribbon, circle, ellipse, ribbon, rounded_box
 
 
 def _knife(b: _Build) -> None:

@@ -10,19 +10,8 @@ from collections.abc import Callable
 
 import numpy as np
 
-from services.world.shapes.build import (
-    Material,
-    _Build,
-    _c,
-    _paint_steel,
-    _paint_wood,
-)
-from services.world.shapes.outline import (
-    capped_ribbon,
-    circle,
-    ribbon,
-    rounded_box,
-)
+from services.world.shapes.build import Material, _Build, _c, _paint_steel, _paint_wood
+from services.world.shapes.outline import capped_ribbon, circle, ribbon, rounded_box
 
 
 def _tennis_ball(b: _Build) -> None:
