@@ -1,9 +1,9 @@
 """What the parts of the pymunk arm share: parameters, outcomes, collision filters, polygons.
 
 Apart from :mod:`~services.sim.physics.plant` (the arm and its joint servos),
-:mod:`~services.sim.physics.gripper` and :mod:`~services.sim.physics.objects` because every one
-of them uses these values, and they are plain data that callers (the sim's robot, the tests)
-read without the simulation around them.
+:mod:`~services.sim.physics.gripper` and :mod:`~services.sim.physics.objects` because all three
+use these records and constants, and callers (the sim's robot catches :class:`GripperError`)
+need them without the space's behaviour.
 """
 
 from __future__ import annotations

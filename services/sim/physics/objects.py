@@ -2,7 +2,8 @@
 
 A mixin of :class:`~services.sim.physics.plant.ArmPhysics`, apart from the arm because objects
 are bodies of their own (convex parts, mass by area, a Coulomb-plus-viscous table drag in their
-velocity function) that the gripper and the arm only touch through contacts.
+velocity function): the arm's links never touch them, and the gripper reaches them only through
+its finger contacts and its hold.
 """
 
 from __future__ import annotations
