@@ -3,7 +3,7 @@
     python bench/servo.py [--n 100] [--seed0 0] [--segmenter oracle] [--constraints p2p,par]
                           [--max-steps 150] [--noise 0] [--json FILE]
 
-Each case (scene ``seed:S``, its randomly drawn graspable target, the same start pose) is run
+Each case (scene ``seed:S``, its seeded referent, the scene's own start pose) is run
 once with each controller, side by side, with the oracle segmenter by default so that only the
 Jacobian differs. It prints both success rates, the median steps to convergence of each (over
 the cases both converged on, so the medians are paired), the ratio Broyden / analytic (the
@@ -55,11 +55,13 @@ def main(argv: list[str] | None = None) -> int:
         row: dict = {"seed": case.seed, "target": case.target_kind}
         for name, cfg in configs.items():
             t0 = time.perf_counter()
-            run = run_grasp(case.scene, case.target_id, segment, cfg)
+            run = run_grasp(
+                case.scene, segment, cfg, prompt=case.prompt(), target=case.target_id
+            )
             wall[name] += time.perf_counter() - t0
             steps[name] += run.steps
             row[name] = {
-                "success": run.success,
+                "success": run.success and run.correct is True,
                 "failure": run.failure,
                 "steps": run.steps,
                 "converged_at": run.converged_at,

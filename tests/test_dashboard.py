@@ -23,7 +23,7 @@ import uvicorn
 
 from services.bus.messages import CameraFrame, Constraints, JointState, MaskFrame, TaskStatus
 from services.composer.constraints import compose
-from services.composer.service import to_message
+from services.composer.wire import to_message
 from services.gateway.app import create_app
 from services.gateway.bus import InMemoryBus, LiveView
 from services.gateway.dashboard import (

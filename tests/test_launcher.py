@@ -17,7 +17,8 @@ from services.bus.messages import MaskFrame, TaskSpec, TaskStatus
 from services.bus.runtime import rendezvous_owner
 from services.cli import build_parser
 from services.composer.constraints import Heuristics
-from services.composer.service import ComposerState, to_message
+from services.composer.tracking import ComposerCore
+from services.composer.wire import to_message
 from services.launcher.up import build_specs
 from services.segmenter.service import ActiveTasks, owned_robots
 from services.sim.oracle import FrameCache, oracle_key
@@ -70,7 +71,7 @@ def _mask(prob: np.ndarray, tid: str = "t1") -> MaskFrame:
 
 
 def test_composer_drops_line_constraints_for_round_targets_and_reports_lost() -> None:
-    state = ComposerState(Heuristics())
+    state = ComposerCore(Heuristics())
     state.on_task(TaskSpec(robot="r1", frame_id=0, task_id="t1", prompt="x",
                            constraints=("p2p", "par")))  # fmt: skip
     yy, xx = np.mgrid[:224, :224]

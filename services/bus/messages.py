@@ -431,14 +431,15 @@ class CameraFrame(Message):
 class JointState(Message):
     """Measured arm state: joint angles (rad), rates, end-effector pose, gripper.
 
-    Version 2 adds the robot's grasp verdict. The servo cannot tell which object its fingers
-    closed on; a robot that can (the simulator knows the target and judges the grasp, carry
-    and slip) says so here, and the servo ends the task with that verdict instead of assuming
-    success. Robots that cannot judge leave ``verdict`` as None.
+    Version 2 adds the robot's grasp verdict: a robot that can judge its grasp, carry and slip
+    (the simulator) says so here, and the servo ends the task with that verdict instead of
+    assuming success. Robots that cannot judge leave ``verdict`` as None. Version 3 adds
+    ``referent``: the object the task's prompt refers to, for a robot whose world can tell (the
+    simulator's description grammar); None elsewhere. It is only reported, never servoed on.
     """
 
     TYPE: ClassVar[str] = "joints"
-    VERSION: ClassVar[int] = 2
+    VERSION: ClassVar[int] = 3
     ARRAYS: ClassVar[Mapping[str, ArraySpec]] = {
         "q": ArraySpec(_F8),
         "dq": ArraySpec(_F8, optional=True),
@@ -459,6 +460,8 @@ class JointState(Message):
     verdict: GraspVerdict | None = None
     """The robot's judgement of that task's grasp once it has one, else None."""
     verdict_reason: str = ""
+    referent: str | None = None
+    """Id of the object the task's prompt refers to, when the robot's world can tell."""
 
     def _validate(self) -> None:
         if self.dq is not None and self.dq.shape != self.q.shape:
@@ -466,6 +469,7 @@ class JointState(Message):
         self._set("gripper_opening", _real(self.gripper_opening, "gripper_opening", optional=True))
         self._set("gripper_lowered", _bool(self.gripper_lowered, "gripper_lowered"))
         self._set("grasped", _str(self.grasped, "grasped", optional=True))
+        self._set("referent", _str(self.referent, "JointState.referent", optional=True))
         self._set("task_id", _str(self.task_id, "JointState.task_id", optional=True))
         self._set("verdict_reason", _str(self.verdict_reason, "JointState.verdict_reason"))
         if self.verdict not in (None, "succeeded", "failed"):
@@ -631,10 +635,15 @@ class TaskSpec(Message):
 
 @_message
 class TaskStatus(Message):
-    """Progress of a task. ``history`` is ``[[step, |e|], ...]``; ``error`` the latest vector."""
+    """Progress of a task. ``history`` is ``[[step, |e|], ...]``; ``error`` the latest vector.
+
+    Version 2 adds the honest verdict of a grasp: ``grasped`` (the object held at the end, as
+    the robot names it), ``referent`` (the object the prompt refers to, when the robot's world
+    can tell) and ``correct`` (whether they are the same; None when the referent is unknown).
+    """
 
     TYPE: ClassVar[str] = "status"
-    VERSION: ClassVar[int] = 1
+    VERSION: ClassVar[int] = 2
     ARRAYS: ClassVar[Mapping[str, ArraySpec]] = {
         "history": ArraySpec(_F8, (2,), width=2),
         "error": ArraySpec(_F8, optional=True),
@@ -649,9 +658,16 @@ class TaskStatus(Message):
     created_ns: int | None = None
     started_ns: int | None = None
     finished_ns: int | None = None
+    grasped: str | None = None
+    referent: str | None = None
+    correct: bool | None = None
 
     def _validate(self) -> None:
         self._set("task_id", _ident(self.task_id, "task id"))
+        self._set("grasped", _str(self.grasped, "TaskStatus.grasped", optional=True))
+        self._set("referent", _str(self.referent, "TaskStatus.referent", optional=True))
+        if self.correct is not None:
+            self._set("correct", _bool(self.correct, "TaskStatus.correct"))
         self._set("state", _choice(self.state, "TaskStatus.state", TASK_STATES))
         self._set("reason", _str(self.reason, "TaskStatus.reason"))
         self._set("step", _int(self.step, "TaskStatus.step"))

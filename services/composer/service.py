@@ -1,6 +1,8 @@
 """The composer service: masks -> constraint errors and keypoints (or "target lost"), per robot.
 
-Bus wiring only; the geometry is :func:`services.composer.compose`.
+Bus wiring only: the per-robot state is :class:`services.composer.tracking.ComposerCore` (the
+same core the sim's in-process harness runs), the geometry :func:`services.composer.compose`,
+the wire form :func:`services.composer.wire.to_message`.
 
 * subscribes ``promptservo/robots/*/task`` (FIFO): which constraints each task servos on;
 * subscribes ``promptservo/robots/*/mask`` (newest-wins ring, drained in the service thread);
@@ -19,12 +21,9 @@ import logging
 import threading
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
-
-import numpy as np
 
 from services.bus import keys
-from services.bus.messages import Constraints, FrameCounter, MaskFrame, TaskSpec
+from services.bus.messages import FrameCounter, MaskFrame, TaskSpec
 from services.bus.observability import (
     ObservabilitySettings,
     ServiceMetrics,
@@ -46,163 +45,21 @@ from services.bus.runtime import (
     serve_info,
 )
 from services.bus.session import BusSettings, add_bus_arguments, open_session
-from services.composer.constraints import CONSTRAINTS, Composition, Heuristics, compose
-from services.sim.task import TaskConfig, select_constraints
+from services.composer.constraints import Heuristics
+from services.composer.tracking import ComposerCore
+from services.composer.wire import to_message
 
 __all__ = [
-    "DEFAULT_CONSTRAINTS",
     "SERVICE",
     "ComposerMetrics",
-    "ComposerState",
     "add_arguments",
     "main",
     "run",
+    "to_message",
 ]
 
 SERVICE = "composer"
-DEFAULT_CONSTRAINTS: tuple[str, ...] = ("p2p", "par")
 log = logging.getLogger("promptservo.composer")
-
-
-@dataclass
-class _Track:
-    task_id: str | None
-    requested: tuple[str, ...]
-    constraints: tuple[str, ...] | None = None
-    """Decided at the task's first frame with a target (round targets drop line constraints)."""
-    direction: np.ndarray | None = None
-    point: np.ndarray | None = None
-
-
-class ComposerState:
-    """Per-robot composition state: the task's constraints, the last principal direction and,
-    with ``track_target``, the last principal point (the mask blob nearest it is kept, so a
-    segmenter that also lights up another object does not make the servo jump to it)."""
-
-    def __init__(
-        self,
-        heuristics: Heuristics,
-        threshold: float = 0.5,
-        min_support: int = 50,
-        round_elongation: float = TaskConfig.round_elongation,
-        track_target: bool = True,
-    ) -> None:
-        self.heuristics = heuristics
-        self.track_target = track_target
-        self.round_elongation = round_elongation
-        self.threshold = threshold
-        self.min_support = min_support
-        self._tasks: dict[str, tuple[str, ...]] = {}
-        self._tracks: dict[str, _Track] = {}
-        self._warned: set[str] = set()
-
-    def on_task(self, spec: TaskSpec) -> None:
-        if spec.action != "start":
-            return
-        names = spec.constraints or DEFAULT_CONSTRAINTS
-        bad = [n for n in names if n not in CONSTRAINTS]
-        if bad:
-            log.warning(
-                "task %s asks for unknown constraints %s; using defaults",
-                spec.task_id,
-                bad,
-                extra=log_ids(spec.robot, spec.task_id),
-            )
-            names = DEFAULT_CONSTRAINTS
-        self._tasks[spec.task_id] = tuple(names)
-        if len(self._tasks) > 1024:
-            self._tasks.pop(next(iter(self._tasks)))
-
-    def compose(self, mask: MaskFrame) -> Composition:
-        """The composition of one mask, with the robot's task state carried forward.
-
-        As in the in-process loop (:func:`services.sim.task.select_constraints`), the first
-        frame where the target is seen decides the constraint set: a round target has no
-        principal line, so p2l/l2l/par are dropped when a point constraint remains.
-        """
-        names = self._tasks.get(mask.task_id or "")
-        if names is None:
-            names = DEFAULT_CONSTRAINTS
-            if mask.task_id and mask.task_id not in self._warned:
-                self._warned.add(mask.task_id)
-                log.info(
-                    "task %s not seen; composing %s",
-                    mask.task_id,
-                    ",".join(names),
-                    extra=log_ids(mask.robot, mask.task_id),
-                )
-        track = self._tracks.get(mask.robot)
-        if track is None or track.task_id != mask.task_id or track.requested != names:
-            track = _Track(mask.task_id, names)
-            self._tracks[mask.robot] = track
-        prob = mask.prob.astype(np.float32) / 255.0
-        comp = self._compose(prob, track.constraints or names, track.direction, track.point)
-        if track.constraints is None and comp.features is not None:
-            chosen, note = select_constraints(
-                names, comp.features.elongation, self.round_elongation
-            )
-            track.constraints = chosen
-            if note:
-                log.info(
-                    "%s task %s: %s",
-                    mask.robot,
-                    mask.task_id,
-                    note,
-                    extra=log_ids(mask.robot, mask.task_id),
-                )
-                comp = self._compose(prob, chosen, track.direction, track.point)
-        if comp.features is not None:
-            track.direction, track.point = comp.features.direction, comp.features.point
-        return comp
-
-    def _compose(
-        self,
-        prob: np.ndarray,
-        names: tuple[str, ...],
-        direction: np.ndarray | None,
-        point: np.ndarray | None,
-    ) -> Composition:
-        return compose(
-            prob,
-            names,
-            self.heuristics,
-            threshold=self.threshold,
-            min_support=self.min_support,
-            largest_component=self.track_target,
-            previous_direction=direction,
-            previous_point=point if self.track_target else None,
-        )
-
-
-def to_message(
-    mask: MaskFrame, comp: Composition, frame_id: int, stamp_ns: int | None = None
-) -> Constraints:
-    """The wire form of a composition for the frame that ``mask`` segmented; ``stamp_ns`` is
-    when it was composed (default: now), ``source_stamp_ns`` the camera frame's."""
-    kp = comp.keypoints
-    found = comp.found and comp.error is not None
-    return Constraints(
-        robot=mask.robot,
-        frame_id=frame_id,
-        stamp_ns=time.time_ns() if stamp_ns is None else stamp_ns,
-        source_frame_id=mask.source_frame_id,
-        source_stamp_ns=mask.source_stamp_ns,
-        task_id=mask.task_id,
-        found=found,
-        error=comp.error if found else np.zeros(0),
-        raw=comp.raw if found else None,
-        reason="" if found else f"target lost: {comp.reason}",
-        constraints=comp.constraints,
-        labels=comp.labels,
-        points={k: tuple(float(x) for x in v[:2]) for k, v in kp.points.items()},
-        lines={k: tuple(float(x) for x in v) for k, v in kp.lines.items()},
-        segments=tuple(
-            (name, tuple(float(x) for x in a[:2]), tuple(float(x) for x in b[:2]))
-            for name, a, b in kp.segments
-        ),
-        error_px=comp.error_px if found else None,
-        image_shape=comp.image_shape,
-    )
 
 
 COMPOSE_BUCKETS = (0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0)
@@ -261,7 +118,7 @@ def run(args: argparse.Namespace, stop: ShutdownFlag | threading.Event) -> int:
     instance = args.instance or default_instance_id(SERVICE)
     obs = ObservabilitySettings.from_args(args)
     metrics = ComposerMetrics(instance)
-    state = ComposerState(
+    state = ComposerCore(
         Heuristics(), args.threshold, args.min_support, track_target=not args.no_track
     )
     counter = FrameCounter()
@@ -306,6 +163,9 @@ def run(args: argparse.Namespace, stop: ShutdownFlag | threading.Event) -> int:
                                 extra=log_ids(robot, m.task_id))  # fmt: skip
                     continue
                 metrics.seconds.observe(time.perf_counter() - t0)
+                for note in state.drain_notes():
+                    log.info("%s task %s: %s", note.robot, note.task_id, note.text,
+                             extra=log_ids(note.robot, note.task_id))  # fmt: skip
                 pub = publishers.get(robot)
                 if pub is None:
                     pub = publishers[robot] = declare_publisher(session, robot, "constraints")

@@ -36,8 +36,8 @@ from fastapi.responses import FileResponse, StreamingResponse
 from starlette.concurrency import run_in_threadpool
 
 from services.bus import keys
-from services.bus.messages import Constraints
-from services.composer.constraints import Composition, Keypoints
+from services.composer.wire import blank_composition as _blank
+from services.composer.wire import from_message as composition_from
 from services.gateway.bus import LiveView
 from services.gateway.models import Task
 
@@ -84,60 +84,6 @@ ImageFormat = Literal["jpeg", "png"]
 
 
 # ------------------------------------------------------------------------------------ pure
-
-
-def composition_from(msg: Constraints, shape: tuple[int, int], scale: int = 1) -> Composition:
-    """A :class:`Composition` for drawing from the bus's :class:`Constraints` message, with its
-    geometry scaled by ``scale`` (the image it is drawn on is ``shape``, already scaled).
-
-    Only what :func:`draw_overlay` reads is filled in: the weights are not on the wire (the
-    drawing uses ``raw`` and ``error_px``), and ``features`` stays None.
-    """
-    s = float(scale)
-    labels = tuple(msg.labels)
-    raw = None
-    if msg.found:
-        raw = msg.raw if msg.raw is not None else msg.error
-        raw = np.asarray(raw, dtype=float)
-        if raw.size != len(labels):
-            labels = tuple(f"e{i}" for i in range(raw.size))
-    points = {k: np.asarray(v[:2], float) * s for k, v in msg.points.items()}
-    lines = {
-        k: np.array([v[0], v[1], v[2] * s], float) for k, v in msg.lines.items() if len(v) == 3
-    }
-    segments = tuple(
-        (n, np.asarray(a, float) * s, np.asarray(b, float) * s) for n, a, b in msg.segments
-    )
-    return Composition(
-        constraints=tuple(msg.constraints),
-        labels=labels,
-        found=bool(msg.found),
-        reason=msg.reason,
-        error=np.asarray(msg.error, float) if msg.found else None,
-        raw=raw,
-        weights=np.ones(len(labels)),
-        pixel_components=np.array([not lbl.startswith("par") for lbl in labels], dtype=bool),
-        features=None,
-        keypoints=Keypoints(points, lines, segments),
-        image_shape=shape,
-    )
-
-
-def _blank(shape: tuple[int, int]) -> Composition:
-    """Nothing to draw but the title: no constraints known (or none current)."""
-    return Composition(
-        constraints=(),
-        labels=(),
-        found=True,
-        reason="",
-        error=None,
-        raw=None,
-        weights=np.ones(0),
-        pixel_components=np.zeros(0, dtype=bool),
-        features=None,
-        keypoints=Keypoints({}, {}),
-        image_shape=shape,
-    )
 
 
 def _fresh(received_ns: int, now_ns: int, stale_s: float) -> bool:

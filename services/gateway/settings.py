@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from typing import Final
 
 from services.bus import keys
+from services.composer.registry import DEFAULT_CONSTRAINTS  # the one definition
 
 __all__ = [
     "DEFAULT_CONSTRAINTS",
@@ -27,8 +28,6 @@ MAX_PROMPT_LENGTH: Final = 200
 """Longest prompt accepted, in characters: CLIP's text encoder reads 77 tokens, and a referring
 expression that needs more than about 200 characters is almost certainly not one."""
 
-DEFAULT_CONSTRAINTS: Final[tuple[str, ...]] = ("p2p", "par")
-"""Point-to-point plus parallel-line: reach the object and align the gripper with its axis."""
 
 DEFAULT_REQUIRED_SERVICES: Final[tuple[str, ...]] = ("segmenter", "composer", "servo")
 """A task needs all three: masks, then constraint errors, then joint commands."""

@@ -19,7 +19,8 @@ Bus wiring:
   own thread, sharing the model with the main loop under a lock (:func:`serve_segment`).
 
 ``--oracle`` replaces the model with the simulator's ground truth
-(key :func:`services.bus.keys.oracle_key`; the sim answers it), for debugging the pipeline and the controller only.
+(the sim answers :func:`services.bus.keys.oracle_key`), for debugging the pipeline and
+the controller only.
 
 """
 
@@ -41,7 +42,6 @@ from services.bus.messages import (
     CameraFrame,
     ContractError,
     FrameCounter,
-    MaskFrame,
     SegmentReply,
     SegmentRequest,
     ServiceInfo,
@@ -73,6 +73,7 @@ from services.bus.runtime import (
     request,
 )
 from services.bus.session import BusSettings, add_bus_arguments, open_session
+from services.segmenter.masks import mask_frame
 
 __all__ = [
     "SERVICE",
@@ -225,7 +226,8 @@ def model_predictor(checkpoint: str | None, device: str, batch_size: int) -> Pre
 
 
 def oracle_predictor(session: object, timeout: float = 2.0) -> Predictor:
-    """Ground truth from the simulator, one request per frame (the sim answers :func:`services.bus.keys.oracle_key`)."""
+    """Ground truth from the simulator, one request per frame (on
+    :func:`services.bus.keys.oracle_key`, which the sim answers)."""
     from services.bus.keys import oracle_key
 
     def predict(frames: list[CameraFrame], prompts: list[str]) -> list[np.ndarray]:
@@ -447,16 +449,13 @@ def run(args: argparse.Namespace, stop: ShutdownFlag | threading.Event) -> int:
                 if pub is None:
                     pub = pubs[frame.robot] = declare_publisher(session, frame.robot, "mask")
                 pub.put(
-                    MaskFrame(
-                        robot=frame.robot,
-                        frame_id=counter(),
-                        stamp_ns=done_ns,
-                        source_frame_id=frame.frame_id,
-                        source_stamp_ns=frame.stamp_ns,
-                        prob=np.clip(np.rint(prob * 255.0), 0, 255).astype(np.uint8),
+                    mask_frame(
+                        frame,
+                        prob,
                         prompt=prompt,
                         segmenter=instance,
-                        latency_ms=max(0.0, (done_ns - frame.stamp_ns) / 1e6),
+                        frame_id=counter(),
+                        done_ns=done_ns,
                         task_id=tid,
                         encoding=args.mask_encoding,
                     )

@@ -32,7 +32,7 @@ import math
 from collections import deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Any, Final
+from typing import Any, Final, Protocol
 
 import numpy as np
 
@@ -45,9 +45,23 @@ from services.bus.messages import (
 )
 from services.servo.controller import Command, ControllerConfig, ControllerState, UIBVSController
 
-__all__ = ["RUNNER_OPTIONS", "Outputs", "RunnerConfig", "TaskRunner", "controller_config_from"]
+__all__ = [
+    "RUNNER_OPTIONS",
+    "Outputs",
+    "RunnerConfig",
+    "Stepper",
+    "TaskRunner",
+    "controller_config_from",
+]
 
 NS: Final = 1_000_000_000
+
+
+class Stepper(Protocol):
+    """What the runner drives: :class:`UIBVSController`, or a reference controller with the
+    same step (the sim's analytic-Jacobian one, for comparisons)."""
+
+    def step(self, error: np.ndarray | None, q: np.ndarray) -> Command: ...
 
 
 @dataclass(frozen=True)
@@ -138,6 +152,10 @@ class _Task:
     accepted_ns: int = 0
     started_ns: int | None = None
     finished_ns: int | None = None
+    grasped: str | None = None
+    """What the robot held when a grasp task ended (its ``JointState.grasped``)."""
+    referent: str | None = None
+    """The object the prompt refers to, when the robot's world can tell (``JointState``)."""
 
     @property
     def terminal(self) -> bool:
@@ -157,15 +175,19 @@ class TaskRunner:
         config: RunnerConfig | None = None,
         controller: ControllerConfig | None = None,
         remember: int = 256,
+        controller_factory: Callable[[ControllerConfig], Stepper] | None = None,
     ) -> None:
         self.robot = robot
         self.config = config if config is not None else RunnerConfig()
         self.base_controller = controller if controller is not None else ControllerConfig()
         self._counter = counter
         self._remember = remember
+        self._make_controller: Callable[[ControllerConfig], Stepper] = (
+            controller_factory if controller_factory is not None else UIBVSController
+        )
         self._tasks: dict[str, _Task] = {}
         self._active: _Task | None = None
-        self._controller: UIBVSController | None = None
+        self._controller: Stepper | None = None
         self._joints: deque[JointState] = deque(maxlen=self.config.joint_history)
         self._last_cmd_q: np.ndarray | None = None
         self._last_cmd_ns: int | None = None
@@ -228,7 +250,7 @@ class TaskRunner:
             out.statuses.append(self._status(task))
             return out
         self._active = task
-        self._controller = UIBVSController(cfg)
+        self._controller = self._make_controller(cfg)
         self._last_cmd_q = None
         self._last_cmd_ns = None
         self._last_fresh_ns = now_ns
@@ -241,6 +263,8 @@ class TaskRunner:
         """A joint state: kept for matching, and it drives the grasp sequence."""
         self._joints.append(js)
         task = self._active
+        if task is not None and js.task_id == task.spec.task_id and js.referent is not None:
+            task.referent = js.referent
         if task is None or task.state != "grasping" or self._grasp_step is None:
             return Outputs()
         return self._advance_grasp(task, js, now_ns)
@@ -440,6 +464,8 @@ class TaskRunner:
         return out
 
     def _end(self, task: _Task, state: str, reason: str, now_ns: int) -> None:
+        if task.spec.grasp and self.latest_joints is not None and task is self._active:
+            task.grasped = self.latest_joints.grasped
         task.state = state
         task.reason = reason
         task.finished_ns = now_ns
@@ -496,4 +522,15 @@ class TaskRunner:
             created_ns=task.spec.created_ns,
             started_ns=task.started_ns,
             finished_ns=task.finished_ns,
+            grasped=task.grasped,
+            referent=task.referent,
+            correct=self._correct(task),
         )
+
+    @staticmethod
+    def _correct(task: _Task) -> bool | None:
+        """Whether a finished grasp task holds the prompt's referent; None while running, for a
+        task without grasp, or when the robot cannot tell the referent."""
+        if not (task.terminal and task.spec.grasp and task.referent is not None):
+            return None
+        return task.state == "succeeded" and task.grasped == task.referent

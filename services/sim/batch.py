@@ -1,6 +1,10 @@
-"""Many random grasps: the scenes ``seed:S0 .. seed:S0+N-1``, a random graspable robot object
-as each one's target, the same cases for every controller and segmenter (so comparisons are
-paired), and the summary numbers the docs report.
+"""Many random grasps: the scenes ``seed:S0 .. seed:S0+N-1``, each with a referent drawn by the
+seed among the graspable objects of the scene's start view, the same cases for every
+controller and segmenter (so comparisons are paired), and the summary numbers the docs report.
+
+Two rates are reported side by side: **correct-object grasps** (the grasped object is the
+prompt's referent: the honest figure) and **any-object grasps** (the robot grasped and carried
+something: what the servoing alone achieved).
 """
 
 from __future__ import annotations
@@ -12,10 +16,16 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Any
 
-from services.sim.loop import GraspRun, LoopConfig, SegmentFn, run_grasp
-from services.sim.scenes import GraspScene, _rng_for, sample_grasp_scene
+import numpy as np
 
-__all__ = ["BatchSummary", "GraspCase", "grasp_cases", "run_batch", "summarize"]
+from services.sim.arm import ArmGeometry, forward_kinematics
+from services.sim.camera_rig import EyeInHandCamera
+from services.sim.loop import GraspRun, LoopConfig, SegmentFn, run_grasp
+from services.sim.scenes import GraspScene, _rng_for, sample_grasp_scene, visible_ids
+from services.world.catalogue import KINDS
+from services.world.prompts import prompt_for_target
+
+__all__ = ["BatchSummary", "GraspCase", "grasp_case", "grasp_cases", "run_batch", "summarize"]
 
 
 @dataclass(frozen=True)
@@ -28,13 +38,27 @@ class GraspCase:
     def target_kind(self) -> str:
         return self.scene.scene.object(self.target_id).kind
 
+    def prompt(self, wording: str = "template") -> str:
+        """The case's prompt: the catalogue's template for its referent, or ``wording`` as a
+        format with ``{noun}``, ``{colour}`` and ``{kind}`` (e.g. ``"grab the {noun}"``)."""
+        obj = self.scene.scene.object(self.target_id)
+        if wording == "template":
+            return prompt_for_target(obj.kind, obj.colour)
+        k = KINDS[obj.kind]
+        return wording.format(noun=k.noun, colour=obj.colour, kind=obj.kind)
 
-def grasp_case(seed: int) -> GraspCase:
-    """Scene ``seed:S`` and its target: one of its graspable robot objects, drawn by the seed."""
-    gs = sample_grasp_scene(seed)
-    ids = gs.graspable_ids()
-    if not ids:  # sample_grasp_scene places only reachable, gripper-sized objects
-        raise RuntimeError(f"seed {seed}: the scene has no graspable object")
+
+def grasp_case(seed: int, geometry: ArmGeometry | None = None) -> GraspCase:
+    """Scene ``seed:S`` and its referent: one of the graspable objects in its start view,
+    drawn by the seed (never by the run)."""
+    g = geometry if geometry is not None else ArmGeometry()
+    gs = sample_grasp_scene(seed, g)
+    assert gs.q0 is not None  # seed scenes carry their start pose
+    pose = forward_kinematics(g, np.asarray(gs.q0))
+    seen = set(visible_ids(gs.scene, pose, EyeInHandCamera()))
+    ids = [i for i in gs.graspable_ids(g) if i in seen]
+    if not ids:  # sample_grasp_scene places only graspable objects, three or more in view
+        raise RuntimeError(f"seed {seed}: the start view shows no graspable object")
     return GraspCase(seed, gs, ids[int(_rng_for(seed, 3).integers(len(ids)))])
 
 
@@ -50,6 +74,7 @@ def grasp_cases(n: int, seed0: int = 0) -> Iterable[GraspCase]:
 @dataclass(frozen=True)
 class BatchSummary:
     n: int
+    correct: int
     successes: int
     failures: dict[str, int]
     median_steps: float | None
@@ -59,29 +84,36 @@ class BatchSummary:
     runs: list[dict[str, Any]]
 
     @property
+    def correct_rate(self) -> float:
+        return self.correct / self.n if self.n else 0.0
+
+    @property
     def success_rate(self) -> float:
         return self.successes / self.n if self.n else 0.0
 
     @property
     def by_target(self) -> dict[str, dict[str, int]]:
-        """Successes and scenes per target kind, lowest success rate first (ties: most scenes).
+        """Correct and any-object grasps per referent kind, worst correct rate first.
 
         A grasp rate hides which objects fail; a segmenter that misses one class (thin markers)
         shows up here as one bad row.
         """
         tally: dict[str, dict[str, int]] = {}
         for r in self.runs:
-            t = tally.setdefault(str(r["target"]), {"n": 0, "successes": 0})
+            t = tally.setdefault(str(r["target"]), {"n": 0, "correct": 0, "successes": 0})
             t["n"] += 1
+            t["correct"] += r["correct"] is True
             t["successes"] += bool(r["success"])
         order = sorted(
-            tally, key=lambda k: (tally[k]["successes"] / tally[k]["n"], -tally[k]["n"], k)
+            tally, key=lambda k: (tally[k]["correct"] / tally[k]["n"], -tally[k]["n"], k)
         )
         return {k: tally[k] for k in order}
 
     def to_json(self) -> dict[str, Any]:
         return {
             "n": self.n,
+            "correct": self.correct,
+            "correct_rate": self.correct_rate,
             "successes": self.successes,
             "success_rate": self.success_rate,
             "failures": self.failures,
@@ -98,8 +130,12 @@ class BatchSummary:
 def _row(case: GraspCase, run: GraspRun) -> dict[str, Any]:
     return {
         "seed": case.seed,
-        "target": run.target["kind"],
+        "target": case.target_kind,
+        "prompt": run.prompt,
         "success": run.success,
+        "correct": run.correct,
+        "grasped": run.verdict.grasped,
+        "referent": run.verdict.referent,
         "failure": run.failure,
         "reason": run.reason,
         "steps": run.steps,
@@ -110,12 +146,15 @@ def _row(case: GraspCase, run: GraspRun) -> dict[str, Any]:
 
 
 def summarize(rows: list[dict[str, Any]], wall_s: float) -> BatchSummary:
-    """Success count, failure histogram and medians of a list of run rows."""
+    """Both rates, the failure histogram (a grasp of the wrong object counts as
+    ``wrong_object``) and medians of a list of run rows."""
     conv = [r["converged_at"] for r in rows if r["converged_at"] is not None]
+    fails = Counter(r["failure"] for r in rows if r["correct"] is not True)
     return BatchSummary(
         n=len(rows),
+        correct=sum(r["correct"] is True for r in rows),
         successes=sum(bool(r["success"]) for r in rows),
-        failures=dict(Counter(r["failure"] for r in rows if not r["success"]).most_common()),
+        failures=dict(fails.most_common()),
         median_steps=statistics.median(r["steps"] for r in rows) if rows else None,
         median_converged_steps=statistics.median(conv) if conv else None,
         wall_s=wall_s,
@@ -129,14 +168,18 @@ def run_batch(
     segmenter: SegmentFn,
     config: LoopConfig,
     *,
+    wording: str = "template",
     progress: Callable[[dict[str, Any]], None] | None = None,
     clock: Callable[[], float] = time.perf_counter,
 ) -> BatchSummary:
-    """Run every case; ``progress`` is called with each run's row."""
+    """Run every case; the referent is stated to the verdict, the prompt to the segmenter, and
+    ``progress`` is called with each run's row."""
     t0 = clock()
     rows = []
     for case in cases:
-        run = run_grasp(case.scene, case.target_id, segmenter, config)
+        run = run_grasp(
+            case.scene, segmenter, config, prompt=case.prompt(wording), target=case.target_id
+        )
         rows.append(_row(case, run))
         if progress is not None:
             progress(rows[-1])

@@ -20,6 +20,12 @@ def _sim_run(args: argparse.Namespace) -> int:
     return run_sim_command(args)
 
 
+def _sim_show(args: argparse.Namespace) -> int:
+    from services.sim.commands import run_show_command
+
+    return run_show_command(args)
+
+
 def _sim_batch(args: argparse.Namespace) -> int:
     from services.sim.commands import run_batch_command
 
@@ -107,18 +113,31 @@ def register(sub: argparse._SubParsersAction) -> None:
         "run",
         help="one grasp in one scene",
         description=(
-            "Servo to --target in --scene with the constraints, then lower, close, check the "
-            "held object and carry it 10 cm. Exit status 0 on success, 1 on a failed grasp. "
-            "--json prints a JSON object (success, reason, failure, steps, final_error_px, "
-            "grasped, target, prompt, controller, states, wall time, ...) on the last line."
+            "Servo to what --prompt refers to in --scene (from the scene's own start pose), "
+            "then lower, close and carry what the fingers hold 10 cm. What is grasped follows "
+            "from the model's masks alone; the verdict then compares it with the prompt's "
+            "referent: --target when given, else the world's description grammar (kind, "
+            "synonym, colour, category, shape, use, part, left/right), else 'unknown'. Exit "
+            "status 0 when an object was grasped and it is not known to be the wrong one, 1 "
+            "otherwise. --json prints one JSON object (success, correct, grasped, referent, "
+            "reason, failure, steps, prompt, controller, states, wall time, ...) on the last "
+            "line."
         ),
     )
     r.add_argument(
         "--scene", required=True, metavar="seed:S|FILE", help="a random scene or a JSON file"
     )
-    r.add_argument("--target", required=True, metavar="KIND", help="object kind to grasp")
     r.add_argument(
-        "--prompt", default=None, help="segmenter prompt (default: e.g. 'the yellow banana')"
+        "--prompt",
+        default=None,
+        help="what to grasp, in your words (default: the catalogue's wording for --target)",
+    )
+    r.add_argument(
+        "--target",
+        default=None,
+        metavar="KIND|ID",
+        help="the prompt's referent for the verdict (an object kind, any case, or an id); it "
+        "never moves the start pose or tells the robot anything",
     )
     _loop_arguments(r)
     r.add_argument("--video", metavar="FILE.mp4", help="write camera + top view video")
@@ -132,13 +151,37 @@ def register(sub: argparse._SubParsersAction) -> None:
         "batch",
         help="many random grasps: success rate, failure reasons, median steps",
         description=(
-            "Run --n random grasp scenes seed:S0.. seed:S0+N-1, each with a random graspable "
-            "robot object as target, and print the success rate, the failure reasons and the "
-            "median steps (to convergence)."
+            "Run --n random grasp scenes seed:S0.. seed:S0+N-1, each with a referent drawn by "
+            "the seed among the graspable objects of the scene's start view, and print the "
+            "correct-object grasp rate (the grasped object is the referent) beside the "
+            "any-object grasp rate, the failure reasons and the median steps."
         ),
     )
     b.add_argument("--n", type=int, default=100, help="number of scenes (100)")
     b.add_argument("--seed0", type=int, default=0, help="first scene seed (0)")
+    b.add_argument(
+        "--wording",
+        default="template",
+        metavar="template|FORMAT",
+        help="the prompt of each case: the catalogue's template ('the yellow banana'), or a "
+        "format with {noun}, {colour} and {kind}, e.g. 'grab the {colour} {noun} please'",
+    )
     _loop_arguments(b)
     b.add_argument("--quiet", action="store_true", help="no progress bar")
     b.set_defaults(func=_sim_batch)
+
+    sh = sim.add_parser(
+        "show",
+        help="what a scene holds: a picture of its start view and top view, and a list",
+        description=(
+            "Print the objects of --scene (id, kind, colour, pose, whether the start view "
+            "shows it) and, with --out, write a PNG of the start camera view beside the top "
+            "view of the table."
+        ),
+    )
+    sh.add_argument(
+        "--scene", required=True, metavar="seed:S|FILE", help="a random scene or a JSON file"
+    )
+    sh.add_argument("--out", metavar="FILE.png", help="write the picture here")
+    sh.add_argument("--json", action="store_true", help="print one JSON object")
+    sh.set_defaults(func=_sim_show)

@@ -82,16 +82,30 @@ def loop_config(args: argparse.Namespace) -> LoopConfig:
         raise CliError(str(exc)) from None
 
 
-def run_sim_command(args: argparse.Namespace) -> int:
-    from services.sim.loop import run_grasp  # noqa: PLC0415
+def _scene_and_target(args: argparse.Namespace) -> tuple[Any, int | None]:
     from services.sim.scenes import load_grasp_scene  # noqa: PLC0415
 
-    cfg = loop_config(args)
     try:
         gscene = load_grasp_scene(args.scene)
-        target_id = gscene.target_id(args.target)
+        target = None
+        if args.target is not None:
+            kind = args.target.strip().lower().replace(" ", "_").replace("-", "_")
+            target = int(kind) if kind.isdigit() else gscene.target_id(kind)
+            gscene.scene.object(target)
     except SceneError as exc:
         raise CliError(str(exc)) from None
+    return gscene, target
+
+
+def run_sim_command(args: argparse.Namespace) -> int:
+    from services.sim.loop import run_grasp  # noqa: PLC0415
+
+    if args.prompt is None and args.target is None:
+        raise CliError("give --prompt TEXT (what to grasp), --target KIND (the referent), or both")
+    if args.prompt is not None and not args.prompt.strip():
+        raise CliError("--prompt is empty: say what to grasp, e.g. --prompt 'the yellow banana'")
+    cfg = loop_config(args)
+    gscene, target = _scene_and_target(args)
     segment = load_segment_fn(args.segmenter)
     sink = None
     if args.video:
@@ -102,8 +116,8 @@ def run_sim_command(args: argparse.Namespace) -> int:
         except ValueError as exc:
             raise CliError(str(exc)) from None
     try:
-        run = run_grasp(gscene, target_id, segment, cfg, prompt=args.prompt, sink=sink)
-    except SceneError as exc:
+        run = run_grasp(gscene, segment, cfg, prompt=args.prompt, target=target, sink=sink)
+    except (SceneError, ValueError) as exc:
         raise CliError(str(exc)) from None
     finally:
         if sink is not None:
@@ -121,7 +135,7 @@ def run_sim_command(args: argparse.Namespace) -> int:
         print(json.dumps(out))
     else:
         _print_run(out)
-    return 0 if run.success else 1
+    return 0 if run.success and run.correct is not False else 1
 
 
 def _fmt(v: float | None, unit: str) -> str:
@@ -129,18 +143,20 @@ def _fmt(v: float | None, unit: str) -> str:
 
 
 def _print_run(out: dict[str, Any]) -> None:
-    t = out["target"]
     verdict = "SUCCESS" if out["success"] else f"FAILED ({out['failure']})"
-    print(f"{verdict}: {out['reason']}")
+    correct = {True: "correct object", False: "WRONG OBJECT", None: "referent unknown"}
+    print(f"{verdict}, {correct[out['correct']]}: {out['reason']}")
     print(
-        f"target {t['kind']} (id {t['id']}, {t['colour']}), prompt {out['prompt']!r}, "
+        f"prompt {out['prompt']!r}: grasped {out['grasped'] or 'nothing'}, referent "
+        f"{out['referent'] or out['referent_status']} ({out['referent_note']})"
+    )
+    print(
         f"segmenter {out['segmenter']}, controller {out['controller']}, "
         f"constraints {','.join(out['constraints'])}"
     )
     print(
         f"steps {out['steps']} (converged at {out['converged_at']}), final error "
-        f"{_fmt(out['final_error_px'], 'px')}, par {_fmt(out['final_par_deg'], 'deg')}, "
-        f"grasped {out['grasped']}"
+        f"{_fmt(out['final_error_px'], 'px')}, par {_fmt(out['final_par_deg'], 'deg')}"
     )
     for note in out["notes"]:
         print(f"note: {note}")
@@ -166,15 +182,16 @@ def run_batch_command(args: argparse.Namespace) -> int:
     segment = load_segment_fn(args.segmenter)
     bar = tqdm(total=args.n, desc=f"sim batch ({cfg.controller})", disable=args.quiet,
                file=sys.stderr, unit="grasp")  # fmt: skip
-    ok = [0]
+    ok = [0, 0]
 
     def progress(row: dict[str, Any]) -> None:
-        ok[0] += bool(row["success"])
+        ok[0] += row["correct"] is True
+        ok[1] += bool(row["success"])
         bar.update(1)
-        bar.set_postfix(success=f"{ok[0]}/{bar.n}")
+        bar.set_postfix(correct=f"{ok[0]}/{bar.n}", any=f"{ok[1]}/{bar.n}")
 
     try:
-        summary = run_batch(cases, segment, cfg, progress=progress)
+        summary = run_batch(cases, segment, cfg, wording=args.wording, progress=progress)
     finally:
         bar.close()
     out = summary.to_json()
@@ -183,13 +200,16 @@ def run_batch_command(args: argparse.Namespace) -> int:
         segmenter=segment.name,
         controller=cfg.controller,
         constraints=list(cfg.task.constraints),
+        wording=args.wording,
     )
     if args.json:
         print(json.dumps(out))
         return 0
     print(
-        f"success {summary.successes}/{summary.n} = {100 * summary.success_rate:.1f}% "
-        f"(seeds {args.seed0}..{args.seed0 + args.n - 1}, {segment.name}, {cfg.controller}, "
+        f"correct-object grasps {summary.correct}/{summary.n} = "
+        f"{100 * summary.correct_rate:.1f}%, any-object grasps {summary.successes}/{summary.n} "
+        f"= {100 * summary.success_rate:.1f}% (seeds {args.seed0}..{args.seed0 + args.n - 1}, "
+        f"{args.wording} prompts, {segment.name}, {cfg.controller}, "
         f"{','.join(cfg.task.constraints)})"
     )
     if summary.failures:
@@ -197,12 +217,64 @@ def run_batch_command(args: argparse.Namespace) -> int:
     else:
         print("failures: none")
     print(
-        "by target (successes/scenes, worst first): "
-        + ", ".join(f"{k} {v['successes']}/{v['n']}" for k, v in summary.by_target.items())
+        "by target (correct grasps/scenes, worst first): "
+        + ", ".join(f"{k} {v['correct']}/{v['n']}" for k, v in summary.by_target.items())
     )
     print(
         f"median steps {summary.median_steps} (to convergence: "
         f"{summary.median_converged_steps}); {summary.total_steps} steps in "
         f"{summary.wall_s:.1f} s wall ({out['steps_per_s']:.1f} steps/s)"
     )
+    return 0
+
+
+def run_show_command(args: argparse.Namespace) -> int:
+    """``sim show``: the scene's objects, which the start view shows, and a picture."""
+    from services.sim.episode import Frame  # noqa: PLC0415
+    from services.sim.robot import SimRobot  # noqa: PLC0415
+
+    gscene, _ = _scene_and_target(argparse.Namespace(scene=args.scene, target=None))
+    robot = SimRobot("show", gscene, video=False)
+    from services.sim.arm import forward_kinematics  # noqa: PLC0415
+    from services.sim.scenes import visible_ids  # noqa: PLC0415
+
+    pose = forward_kinematics(robot.config.geometry, list(robot.q0))
+    seen = set(visible_ids(gscene.scene, pose, robot.camera))
+    objects = [
+        {
+            "id": o.id,
+            "kind": o.kind,
+            "colour": o.colour,
+            "pose": [o.x, o.y, o.theta],
+            "in_start_view": o.id in seen,
+        }  # fmt: skip
+        for o in gscene.scene.objects
+    ]
+    out: dict[str, Any] = {"scene": gscene.source, "q0": list(robot.q0), "objects": objects}
+    if args.out:
+        import cv2  # noqa: PLC0415
+
+        from services.sim.recording import TopView, compose_frame  # noqa: PLC0415
+
+        cap = robot.capture()
+        frame = Frame(0, f"{gscene.source}: start view", cap.view, None, None,
+                      cap.physics_state, cap.footprint, None, cap.scene)  # fmt: skip
+        img = compose_frame(frame, TopView(gscene.scene.table))
+        path = Path(args.out)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        if not cv2.imwrite(str(path), cv2.cvtColor(img, cv2.COLOR_RGB2BGR)):
+            raise CliError(f"could not write {path} (is it a .png path in a writable folder?)")
+        out["picture"] = str(path)
+    if args.json:
+        print(json.dumps(out))
+        return 0
+    print(f"{gscene.source}: {len(objects)} objects, start pose q0 = "
+          f"{', '.join(f'{v:.3f}' for v in robot.q0)} rad")  # fmt: skip
+    for o in objects:
+        where = "in the start view" if o["in_start_view"] else "out of view"
+        x, y, th = o["pose"]
+        print(f"  id {o['id']}: {o['colour']} {o['kind']} at ({x:.3f}, {y:.3f}) m, "
+              f"{th:+.2f} rad, {where}")  # fmt: skip
+    if "picture" in out:
+        print(f"picture: {out['picture']}")
     return 0

@@ -1,79 +1,107 @@
-"""The closed grasp loop in one process (paper Alg. 1 on the simulated arm).
+"""Algorithm 1 in one process: the very cores the services run, wired by plain calls on
+simulated time (what ``promptservo sim run`` and ``sim batch`` drive).
 
-Every control period: render the eye-in-hand view -> segment it (the oracle's ground-truth
-visible mask of the target, or a checkpoint with a prompt) -> compose the constraints ->
-``controller.step(error, q)`` -> joint targets -> advance the physics by the control period ->
-copy the physics poses back into the rendered scene. When the controller converges the grasp
-task takes over (:mod:`services.sim.task`): lower, close, check the held object, lift, carry
-10 cm, check for slip.
+One exchange per camera period mirrors the bus pipeline message for message:
 
-Everything runs on simulated time with seeded randomness, so a scene, target and configuration
-give the same trajectory and result on every run; only the wall-clock fields differ.
+    plant (:class:`~services.sim.robot.SimRobot`) --CameraFrame, JointState-->
+    segmenter (oracle or model) --MaskFrame--> composer (:class:`ComposerCore`) --Constraints-->
+    servo (:class:`~services.servo.runner.TaskRunner`) --JointCommand--> plant
+
+with the same message types, the same constraint choice and target tracking, the same task
+lifecycle, probing, Broyden update and grasp sequence as the segmenter, composer, servo and sim
+services; only the transport is a function call and the clock is the simulation's. The plant's
+grasp judge and the honest verdict (:mod:`services.sim.verdict`) decide the result; the prompt's
+referent is never shown to the robot: it starts from the scene's own pose, and the oracle
+segmenter is the only part that reads the referent (it *is* the ground truth).
+
+Everything is seeded, so a scene, prompt and configuration give the same trajectory and result
+on every run; only the wall-clock fields differ.
 """
 
 from __future__ import annotations
 
-import math
+import itertools
+import re
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
-from typing import Any, Literal, Protocol
+from dataclasses import dataclass
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
 
-from services.composer.constraints import Composition, Heuristics, compose
-from services.servo import AnalyticController, ControllerConfig, UIBVSController
-from services.sim.arm import ArmGeometry, IKError
-from services.sim.camera_rig import CameraMount, EyeInHandCamera
+from services.bus.messages import CameraFrame, TaskSpec, TaskStatus
+from services.composer.tracking import ComposerCore
+from services.composer.wire import to_message
+from services.segmenter.masks import mask_frame
+from services.servo import AnalyticController, ControllerConfig
+from services.servo.controller import Command
+from services.servo.runner import Outputs, RunnerConfig, TaskRunner
+from services.sim.episode import (
+    ControllerName,
+    Frame,
+    FrameSink,
+    GraspRun,
+    LoopConfig,
+    StepRecord,
+)
 from services.sim.image_model import TargetModel, analytic_jacobian
-from services.sim.physics import ArmPhysics
-from services.sim.scenes import MASSES, GraspScene, _rng_for, sample_start_pose
-from services.sim.task import GraspTask, Phase, TaskConfig, select_constraints
+from services.sim.robot import SimRobot, build_physics, sync_scene
+from services.sim.scenes import GraspScene
 from services.world.prompts import prompt_for_target
-from services.world.render import View
-from services.world.scene import Scene, SceneError, SceneObject
-from services.world.shapes import get_geometry
 
 __all__ = [
+    "ControllerName",
     "Frame",
     "FrameSink",
     "GraspRun",
+    "GroundTruth",
     "LoopConfig",
     "ModelSegmenter",
     "OracleSegmenter",
     "SegmentFn",
+    "SimClock",
     "StepRecord",
     "build_physics",
     "run_grasp",
     "sync_scene",
 ]
 
-ControllerName = Literal["broyden", "analytic"]
+ROBOT = "sim-0"
+
+
+class GroundTruth(Protocol):
+    """The plant's true visible mask (0/255) of a prompt's referent in one of its frames."""
+
+    def __call__(self, frame_id: int, prompt: str) -> NDArray[np.uint8]: ...
 
 
 class SegmentFn(Protocol):
-    """What the loop needs from a segmenter: a name, its input size, and view -> probability."""
+    """What the loop needs from a segmenter: a name, its input size, and frame -> probability.
+    ``truth`` is offered to every segmenter; only the oracle reads it."""
 
     name: str
     size: tuple[int, int]
 
-    def __call__(self, view: View, target: SceneObject, prompt: str) -> NDArray[np.float32]: ...
+    def __call__(
+        self, frame: CameraFrame, prompt: str, truth: GroundTruth
+    ) -> NDArray[np.float32]: ...
 
 
 class OracleSegmenter:
-    """Ground truth: the target's visible mask as a probability map (ignores the prompt)."""
+    """Ground truth: the referent's visible mask (empty when it is absent, out of view, or
+    the prompt's referent is unknown)."""
 
     name = "oracle"
 
     def __init__(self, size: tuple[int, int] = (224, 224)) -> None:
         self.size = (int(size[0]), int(size[1]))
 
-    def __call__(self, view: View, target: SceneObject, prompt: str) -> NDArray[np.float32]:
-        mask = view.object_masks.get(target.id)
-        if mask is None:
-            return np.zeros(view.labels.shape, np.float32)
-        return mask.astype(np.float32)
+    def __call__(self, frame: CameraFrame, prompt: str, truth: GroundTruth) -> NDArray[np.float32]:
+        try:
+            return truth(frame.frame_id, prompt).astype(np.float32) / 255.0
+        except LookupError:
+            return np.zeros(frame.shape, np.float32)
 
 
 class ModelSegmenter:
@@ -84,436 +112,156 @@ class ModelSegmenter:
         self.name = name
         self.size = tuple(int(v) for v in segmenter.size)
 
-    def __call__(self, view: View, target: SceneObject, prompt: str) -> NDArray[np.float32]:
-        return self.segmenter.predict(view.image, prompt)[0]
-
-
-@dataclass(frozen=True)
-class LoopConfig:
-    """How the loop runs. ``control_period`` (s of simulated time per command; the paper sent
-    commands at 1 Hz, 0.3 s lets the joint servos (10/s gain) reach ~95 % of each step);
-    ``max_steps`` controller calls in all (the last one reports the give-up); ``tolerance`` on
-    the weighted error norm (px, par weighted by W/4: 2 px is ~3 mm at the grasp point and
-    ~2 degrees); ``noise_sigma`` camera sensor noise (0..1 image units)."""
-
-    task: TaskConfig = field(default_factory=TaskConfig)
-    controller: ControllerName = "broyden"
-    control_period: float = 0.3
-    max_steps: int = 150
-    tolerance: float = 2.0
-    gain: float = 0.5
-    noise_sigma: float = 0.0
-    mount: CameraMount = field(default_factory=CameraMount)
-    heuristics: Heuristics = field(default_factory=Heuristics)
-    largest_component: bool = False
-    track_target: bool = True
-    """Follow one mask blob: the largest at first, then the one nearest the last principal
-    point (as the composer service does by default; ``--no-track`` there)."""
-    geometry: ArmGeometry = field(default_factory=ArmGeometry)
-
-    def __post_init__(self) -> None:
-        if self.controller not in ("broyden", "analytic"):
-            raise ValueError(f"controller must be 'broyden' or 'analytic', got {self.controller!r}")
-        if not 0.01 <= self.control_period <= 5.0:
-            raise ValueError(f"control_period must be in [0.01, 5] s, got {self.control_period}")
-        if self.max_steps < 2:
-            raise ValueError(f"max_steps must be >= 2, got {self.max_steps}")
-        if not self.noise_sigma >= 0:
-            raise ValueError(f"noise_sigma must be >= 0, got {self.noise_sigma}")
-
-    def controller_config(self) -> ControllerConfig:
-        g = self.geometry
-        return ControllerConfig(
-            gain=self.gain,
-            tolerance=self.tolerance,
-            max_steps=self.max_steps - 1,  # the controller reports the give-up one call later
-            q_min=tuple(float(v) for v in g.lower),
-            q_max=tuple(float(v) for v in g.upper),
-        )
-
-
-@dataclass(frozen=True)
-class StepRecord:
-    """One control step: what was seen and commanded."""
-
-    step: int
-    state: str
-    reason: str
-    q: tuple[float, ...]
-    q_cmd: tuple[float, ...]
-    ee_pose: tuple[float, float, float]
-    found: bool
-    labels: tuple[str, ...]
-    raw: tuple[float, ...] | None
-    error_norm: float | None
-    error_px: float | None
-    par_deg: float | None
-
-    def to_dict(self) -> dict[str, Any]:
-        return {
-            "step": self.step,
-            "state": self.state,
-            "q": list(self.q),
-            "ee_pose": list(self.ee_pose),
-            "found": self.found,
-            "raw": None if self.raw is None else dict(zip(self.labels, self.raw, strict=True)),
-            "error_norm": self.error_norm,
-            "error_px": self.error_px,
-            "par_deg": self.par_deg,
-        }
-
-
-@dataclass(frozen=True)
-class Frame:
-    """What a recorder gets per step (and per grasp phase, with ``composition`` None)."""
-
-    step: int
-    title: str
-    view: View
-    prob: NDArray[np.float32] | None
-    composition: Composition | None
-    physics_state: dict[str, Any]
-    camera_footprint: NDArray[np.float64]
-    target_id: int
-    scene: Scene
-
-
-class FrameSink(Protocol):
-    def add(self, frame: Frame) -> None: ...
+    def __call__(self, frame: CameraFrame, prompt: str, truth: GroundTruth) -> NDArray[np.float32]:
+        return self.segmenter.predict(frame.image, prompt)[0]
 
 
 @dataclass
-class GraspRun:
-    """Everything a run produced; :meth:`to_json` is what ``sim run --json`` prints."""
+class SimClock:
+    """Simulated time in ns: one camera period per exchange, 1 us per message delivered (so
+    every stamp a consumer compares is strictly later than the one before)."""
 
-    success: bool
-    reason: str
-    failure: str | None
-    steps: int
-    converged_at: int | None
-    final_error_px: float | None
-    final_par_deg: float | None
-    grasped: bool
-    held: str | None
-    target: dict[str, Any]
-    prompt: str
-    segmenter: str
-    image_size: tuple[int, int]
-    controller: str
-    constraints: tuple[str, ...]
-    constraints_requested: tuple[str, ...]
-    scene: dict[str, Any]
-    q0: tuple[float, ...]
-    records: list[StepRecord]
-    states: list[dict[str, Any]]
-    sim_time_s: float
-    wall_s: float
-    notes: list[str] = field(default_factory=list)
+    ns: int = 1_000_000_000
 
-    @property
-    def steps_per_s(self) -> float:
-        return self.steps / self.wall_s if self.wall_s > 0 else float("inf")
+    def now_ns(self) -> int:
+        return self.ns
 
-    def to_json(self, trajectory: bool = False) -> dict[str, Any]:
-        """JSON-ready summary; ``trajectory`` adds every step's record."""
-        out: dict[str, Any] = {
-            "success": self.success,
-            "reason": self.reason,
-            "failure": self.failure,
-            "steps": self.steps,
-            "converged_at": self.converged_at,
-            "final_error_px": self.final_error_px,
-            "final_par_deg": self.final_par_deg,
-            "grasped": self.grasped,
-            "held": self.held,
-            "target": self.target,
-            "prompt": self.prompt,
-            "segmenter": self.segmenter,
-            "image_size": list(self.image_size),
-            "controller": self.controller,
-            "constraints": list(self.constraints),
-            "constraints_requested": list(self.constraints_requested),
-            "scene": self.scene,
-            "q0": list(self.q0),
-            "states": self.states,
-            "notes": self.notes,
-            "sim_time_s": self.sim_time_s,
-            "wall_s": self.wall_s,
-            "steps_per_s": self.steps_per_s,
-        }
-        if trajectory:
-            out["trajectory"] = [r.to_dict() for r in self.records]
-        return out
+    def advance(self, seconds: float) -> int:
+        self.ns += max(1, int(round(seconds * 1e9)))
+        return self.ns
 
 
-# -------------------------------------------------------------------------------- helpers
+class _AnalyticStepper:
+    """The analytic-Jacobian reference controller behind the runner's controller interface.
+    It is built at its first step, once the composer has chosen the constraints, and reads the
+    referent's current pose from the plant (a reference may know the truth; the Broyden
+    controller does not)."""
+
+    def __init__(
+        self, cfg: ControllerConfig, plant: SimRobot, composer: ComposerCore, target: int
+    ) -> None:
+        self.cfg, self.plant, self.composer, self.target = cfg, plant, composer, target
+        self._ctrl: AnalyticController | None = None
+        self._model: TargetModel | None = None
+
+    def step(self, error: np.ndarray | None, q: np.ndarray) -> Command:
+        if self._ctrl is None:
+            names = self.composer.constraints_of(self.plant.robot)
+            names = names or self.plant.config.task.constraints
+            obj = self.plant.scene.object(self.target)
+            self._model = TargetModel(obj, self.plant.camera, names, self.plant.config.heuristics)
+            jac = analytic_jacobian(self.plant.config.geometry, self._model)
+            self._ctrl = AnalyticController(jac, self.cfg)
+        assert self._model is not None
+        self._model.target = self.plant.scene.object(self.target)
+        return self._ctrl.step(error, q)
 
 
-def build_physics(scene: Scene, q0: NDArray[np.float64], geometry: ArmGeometry) -> ArmPhysics:
-    """The arm at ``q0`` with every scene object as a body shaped like its collision outline.
-
-    Bodies are named by the object id (as a string) and placed in the object's own frame, so a
-    body's pose *is* the scene object's pose (see :func:`sync_scene`).
-    """
-    physics = ArmPhysics(geometry, q0=q0)
-    for obj in scene.objects:
-        local = get_geometry(obj.kind, obj.colour, obj.variant).footprint() * obj.scale
-        try:
-            physics.add_object(
-                str(obj.id), local, (obj.x, obj.y, obj.theta), MASSES.get(obj.kind, 0.15)
-            )
-        except ValueError as exc:
-            raise SceneError(f"object {obj.id} ({obj.kind}): {exc}") from None
-    return physics
+def _instance_id(name: str) -> str:
+    """A valid bus instance id for a segmenter's display name (a checkpoint path, say)."""
+    tail = re.sub(r"[^A-Za-z0-9_.-]+", "-", name.rstrip("/").rsplit("/", 1)[-1]).strip("-.")
+    return (tail or "segmenter")[:64]
 
 
-def sync_scene(scene: Scene, physics: ArmPhysics) -> Scene:
-    """The scene with every object moved to its physics pose (renderer and physics agree)."""
-    objs = []
-    changed = False
-    for obj in scene.objects:
-        x, y, th = (float(v) for v in physics.object_pose(str(obj.id)))
-        if (x, y, th) != (obj.x, obj.y, obj.theta):
-            changed = True
-            obj = SceneObject(obj.id, obj.kind, obj.colour, x, y, th, obj.scale, obj.variant)
-        objs.append(obj)
-    if not changed:
-        return scene
-    try:
-        return Scene(table=scene.table, lighting=scene.lighting, objects=tuple(objs))
-    except SceneError:
-        return scene  # an object beyond the table edge (carried over it): keep the last view
-
-
-def _resolve_target(gscene: GraspScene, target: str | int) -> int:
+def _target_id(gscene: GraspScene, target: str | int) -> int:
     if isinstance(target, int) and not isinstance(target, bool):
         gscene.scene.object(target)
         return target
     return gscene.target_id(str(target))
 
 
-def _at_limit(geometry: ArmGeometry, q: NDArray[np.float64], tol: float = 2e-3) -> bool:
-    return bool(np.any(q <= geometry.lower + tol) or np.any(q >= geometry.upper - tol))
-
-
-# -------------------------------------------------------------------------------- the loop
-
-
 def run_grasp(
     gscene: GraspScene,
-    target: str | int,
     segmenter: SegmentFn,
     config: LoopConfig | None = None,
     *,
     prompt: str | None = None,
+    target: str | int | None = None,
+    grasp: bool = True,
     sink: FrameSink | None = None,
     clock: Callable[[], float] = time.perf_counter,
 ) -> GraspRun:
-    """Servo to ``target`` (a kind, or an object id) in ``gscene`` and try to grasp it."""
+    """Run one task on ``gscene`` through the services' cores and judge it honestly.
+
+    ``prompt`` is what the segmenter reads (default: the catalogue prompt for ``target``).
+    ``target`` (a kind or an object id) states the referent for the verdict; without it the
+    world's grammar resolves the prompt. Neither moves the start pose.
+    """
     cfg = config if config is not None else LoopConfig()
     wall0 = clock()
-    geom = cfg.geometry
-    tid = _resolve_target(gscene, target)
-    scene = gscene.scene
-    obj = scene.object(tid)
-    prompt_text = prompt if prompt is not None else prompt_for_target(obj.kind, obj.colour)
-    camera = EyeInHandCamera(cfg.mount, segmenter.size, cfg.heuristics, cfg.noise_sigma)
-    if gscene.q0 is not None:
-        q0 = np.asarray(gscene.q0, dtype=np.float64)
-    else:
-        q0 = sample_start_pose(scene, tid, geom, camera, _rng_for(gscene.seed, 1, tid))
-    physics = build_physics(scene, q0, geom)
-    noise_rng = _rng_for(gscene.seed, 2, tid) if cfg.noise_sigma > 0 else None
-    key = str(tid)
-    labels = {str(o.id): f"{o.kind} (id {o.id})" for o in scene.objects}
-    task = GraspTask(key, cfg.task, labels)
-    notes: list[str] = []
-
-    def look() -> tuple[View, NDArray[np.float32]]:
-        view = camera.render(scene, physics.ee_pose(), noise_rng)
-        return view, segmenter(view, scene.object(tid), prompt_text)
-
-    def comp_of(
-        prob: NDArray[np.float32], names: tuple[str, ...], prev: Any, point: Any = None
-    ) -> Composition:
-        return compose(
-            prob,
-            names,
-            cfg.heuristics,
-            largest_component=cfg.largest_component or cfg.track_target,
-            previous_direction=prev,
-            previous_point=point if cfg.track_target else None,
-        )
-
-    def emit(step: int, title: str, view: View, prob: Any, comp: Composition | None) -> None:
-        if sink is None:
-            return
-        sink.add(
-            Frame(
-                step=step,
-                title=title,
-                view=view,
-                prob=prob,
-                composition=comp,
-                physics_state=physics.state(),
-                camera_footprint=camera.footprint(physics.ee_pose()),
-                target_id=tid,
-                scene=scene,
-            )
-        )
-
-    # First look decides whether the target is round (line constraints dropped).
-    view, prob = look()
-    first = comp_of(prob, cfg.task.constraints, None)
-    elong = first.features.elongation if first.features is not None else None
-    names, note = select_constraints(cfg.task.constraints, elong, cfg.task.round_elongation)
-    if note:
-        notes.append(note)
-
-    ctrl_cfg = cfg.controller_config()
+    tid = None if target is None else _target_id(gscene, target)
+    if prompt is None:
+        if tid is None:
+            raise ValueError("give a prompt, or a target to word the prompt for")
+        obj = gscene.scene.object(tid)
+        prompt = prompt_for_target(obj.kind, obj.colour)
+    sim = SimClock()
+    plant = SimRobot(
+        ROBOT, gscene, cfg, size=segmenter.size, video=False, clock_ns=sim.now_ns,
+        controller_name=cfg.controller,
+    )  # fmt: skip
+    composer = ComposerCore(cfg.heuristics, track_target=cfg.track_target)
+    ids = itertools.count(1)
+    factory = None
     if cfg.controller == "analytic":
-        model = TargetModel(obj, camera, names, cfg.heuristics)
-        controller: UIBVSController | AnalyticController = AnalyticController(
-            analytic_jacobian(geom, model), ctrl_cfg
-        )
-    else:
-        model = None
-        controller = UIBVSController(ctrl_cfg)
-
-    records: list[StepRecord] = []
-    states: list[dict[str, Any]] = []
-    prev_dir = prev_pt = None
-    last_state = None
-    converged_at = None
-    step = 0
-    cmd = None
-    while True:
-        comp = comp_of(prob, names, prev_dir, prev_pt)
-        if comp.features is not None:
-            prev_dir, prev_pt = comp.features.direction, comp.features.point
-        q = physics.joint_angles()
-        if model is not None:
-            model.target = scene.object(tid)
-        cmd = controller.step(comp.error, q)
-        step += 1
-        state = cmd.state.value
-        if state != last_state:
-            states.append({"step": step, "state": state, "reason": cmd.reason})
-            last_state = state
-        records.append(
-            StepRecord(
-                step=step,
-                state=state,
-                reason=cmd.reason,
-                q=tuple(float(v) for v in q),
-                q_cmd=tuple(float(v) for v in cmd.q_cmd),
-                ee_pose=tuple(float(v) for v in physics.ee_pose()),  # type: ignore[arg-type]
-                found=comp.found,
-                labels=comp.labels,
-                raw=None if comp.raw is None else tuple(float(v) for v in comp.raw),
-                error_norm=cmd.diagnostics.error_norm,
-                error_px=comp.error_px,
-                par_deg=comp.par_deg,
-            )
-        )
-        emit(step, f"step {step}: {state}", view, prob, comp)
-        if cmd.done:
-            break
-        physics.set_joint_targets(cmd.q_cmd)
-        physics.step(cfg.control_period)
-        scene = sync_scene(scene, physics)
-        view, prob = look()
-
-    assert cmd is not None
-    if cmd.state.value == "converged":
-        converged_at = step
-    task.servo_ended(cmd.state.value, cmd.reason, _at_limit(geom, physics.joint_angles()))
-    grasped = False
-    ref = None
-    if task.phase is Phase.LOWER:
-        blockers = physics.gripper_blockers()
-        task.lowered(blockers)
-        if task.phase is Phase.CLOSE:
-            physics.lower_gripper()
-    if task.phase is Phase.CLOSE:
-        result = physics.close_gripper()
-        scene = sync_scene(scene, physics)
-        task.closed(result.object_id, result.reason)
-        grasped = result.object_id == key
-        if sink is not None:
-            emit(step, f"closed: {result.reason}", look()[0], None, None)
-    if task.phase is Phase.LIFT:
-        ref = physics.relative_pose(key)
-        physics.raise_gripper()
-        task.lifted()
-    if task.phase is Phase.CARRY:
-        assert ref is not None
-        move = None
-        errors = []
-        for dx, dy in _carry_directions(physics, cfg.task.carry_distance, scene):
-            try:
-                move = physics.carry(dx, dy)
-                break
-            except IKError as exc:
-                errors.append(str(exc))
-        scene = sync_scene(scene, physics)
-        if move is None:
-            task.no_carry_path(errors[-1] if errors else "no direction tried")
-        else:
-            held = physics.held_object
-            slip_m, slip_rad = move.max_slip_m, move.max_slip_rad
-            if held == key:
-                now = physics.relative_pose(key)
-                slip_m = max(slip_m, float(np.hypot(*(now[:2] - ref[:2]))))
-                d = (now[2] - ref[2] + math.pi) % (2 * math.pi) - math.pi
-                slip_rad = max(slip_rad, abs(float(d)))
-            task.carried(held, slip_m, slip_rad)
-        if sink is not None:
-            emit(step, f"carried: {task.phase.value}", look()[0], None, None)
-    for phase, note_text in task.history[1:]:
-        states.append({"step": step, "state": phase, "reason": note_text})
-
-    outcome = task.outcome
-    assert outcome is not None
-    last = next((r for r in reversed(records) if r.found), None)
-    return GraspRun(
-        success=outcome.success,
-        reason=outcome.reason,
-        failure=outcome.failure,
-        steps=step,
-        converged_at=converged_at,
-        final_error_px=None if last is None else last.error_px,
-        final_par_deg=None if last is None else last.par_deg,
-        grasped=grasped,
-        held=physics.held_object,
-        target={"id": tid, "kind": obj.kind, "colour": obj.colour},
-        prompt=prompt_text,
-        segmenter=segmenter.name,
-        image_size=camera.size,
-        controller=cfg.controller,
-        constraints=names,
-        constraints_requested=cfg.task.constraints,
-        scene={"source": gscene.source, "seed": gscene.seed, "objects": len(scene.objects)},
-        q0=tuple(float(v) for v in q0),
-        records=records,
-        states=states,
-        sim_time_s=physics.time,
-        wall_s=clock() - wall0,
-        notes=notes,
+        if tid is None:
+            raise ValueError("the analytic reference controller needs the referent: give target")
+        factory = lambda c: _AnalyticStepper(c, plant, composer, tid)  # noqa: E731
+    runner = TaskRunner(
+        ROBOT, ids.__next__, RunnerConfig(), cfg.controller_config(), controller_factory=factory
     )
+    spec = TaskSpec(
+        robot=ROBOT,
+        frame_id=next(ids),
+        stamp_ns=sim.now_ns(),
+        task_id=f"sim-{gscene.seed}",
+        prompt=prompt,
+        constraints=cfg.task.constraints,
+        grasp=grasp,
+        created_ns=sim.now_ns(),
+    )
+    sim.advance(1e-6)
+    plant.begin_task(spec.task_id, prompt, grasp, cfg.task.constraints, target=tid)
+    assert plant.run is not None
+    plant.run.segmenter = segmenter.name
+    plant.run.recorder = sink
+    composer.on_task(spec)
+    instance = _instance_id(segmenter.name)
+    final: list[TaskStatus] = []
 
+    def deliver(out: Outputs) -> None:
+        for cmd in out.commands:
+            sim.advance(1e-6)
+            plant.apply(cmd)
+        for st in out.statuses:
+            if plant.on_status(st):
+                final.append(st)
 
-def _carry_directions(
-    physics: ArmPhysics, distance: float, scene: Scene
-) -> list[tuple[float, float]]:
-    """Carry vectors to try: toward the table's middle first, then back toward the base, then
-    the other ways round (the first the arm can follow is used)."""
-    x, y, h = (float(v) for v in physics.ee_pose())
-    mid = np.array([scene.table.width / 2, scene.table.depth / 2]) - (x, y)
-    n = float(np.linalg.norm(mid))
-    dirs = []
-    if n > 1e-6:
-        dirs.append(mid / n)
-    back = np.array([-math.cos(h), -math.sin(h)])
-    dirs += [back, -back, np.array([-back[1], back[0]]), np.array([back[1], -back[0]])]
-    return [(float(d[0] * distance), float(d[1] * distance)) for d in dirs]
+    deliver(runner.on_task(spec, sim.now_ns()))
+    # every controller call takes one exchange, the grasp a few more, timeouts a few periods
+    limit = cfg.max_steps + 10 + int(30 / cfg.control_period)
+    for _ in range(limit):
+        if final:
+            break
+        fid = next(ids)
+        frame = plant.camera_frame(fid)
+        js = plant.joint_state(fid, frame.stamp_ns)
+        deliver(runner.on_joints(js, sim.advance(1e-6)))
+        active = runner.active
+        if not final and active is not None and runner.status(active.task_id) is not None:
+            state = runner.status(active.task_id).state  # type: ignore[union-attr]
+            if state in ("queued", "probing", "servoing"):
+                prob = segmenter(frame, prompt, plant.oracle_mask)
+                mask = mask_frame(
+                    frame, prob, prompt=prompt, segmenter=instance, frame_id=next(ids),
+                    done_ns=sim.advance(1e-6), task_id=spec.task_id, encoding="raw",
+                )  # fmt: skip
+                comp = composer.compose(mask)
+                cons = to_message(mask, comp, next(ids), sim.advance(1e-6))
+                plant.on_constraints(cons, mask.prob)
+                deliver(runner.on_constraints(cons, sim.advance(1e-6)))
+        deliver(runner.tick(sim.advance(cfg.control_period)))
+    status = final[0] if final else None
+    result = plant.result(status, wall_s=clock() - wall0)
+    result.notes += [n.text for n in composer.drain_notes()]
+    return result

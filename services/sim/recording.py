@@ -18,7 +18,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from services.composer.overlay import draw_overlay
-from services.sim.loop import Frame, GraspRun
+from services.sim.episode import Frame, GraspRun
 from services.world.camera import CameraPose, homography, project
 from services.world.render import render_view
 from services.world.scene import Scene, Table
@@ -61,11 +61,12 @@ class TopView:
         scene: Scene,
         state: dict[str, Any],
         footprint: NDArray[np.float64] | None = None,
-        target_id: int | None = None,
+        referent_id: int | None = None,
     ) -> NDArray[np.uint8]:
         img = self._table(scene)
-        if target_id is not None:
-            obj = scene.object(target_id)
+        known = {o.id for o in scene.objects}
+        if referent_id is not None and referent_id in known:
+            obj = scene.object(referent_id)
             cv2.drawMarker(img, tuple(self.px([obj.x, obj.y])[0]), TARGET, cv2.MARKER_TILTED_CROSS,
                            14, 2, cv2.LINE_AA)  # fmt: skip
         if footprint is not None:
@@ -102,7 +103,7 @@ def compose_frame(frame: Frame, top: TopView) -> NDArray[np.uint8]:
     """One video frame: the camera panel (left) beside the top view (right), with a caption."""
     h = top.size[0]
     left = _camera_panel(frame, h)
-    right = top.draw(frame.scene, frame.physics_state, frame.camera_footprint, frame.target_id)
+    right = top.draw(frame.scene, frame.physics_state, frame.camera_footprint, frame.referent_id)
     img = np.concatenate([left, right], axis=1)
     cv2.putText(img, frame.title, (left.shape[1] + 6, h - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
                 (255, 255, 255), 1, cv2.LINE_AA)  # fmt: skip
@@ -199,9 +200,10 @@ def plot_errors(run: GraspRun, path: str | Path) -> Path:
             )  # fmt: skip
     axes[-1].set_xlabel("control step")
     status = "success" if run.success else f"failed: {run.failure}"
-    axes[0].set_title(
-        f"{run.target['kind']} via {run.controller} / {run.segmenter}: {status}", fontsize=9
-    )
+    if run.verdict.correct is not None:
+        status += ", correct object" if run.verdict.correct else ", wrong object"
+    prompt = run.prompt if len(run.prompt) <= 60 else run.prompt[:57] + "..."
+    axes[0].set_title(f"{prompt!r} via {run.controller} / {run.segmenter}: {status}", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)

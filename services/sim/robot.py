@@ -1,33 +1,30 @@
-"""One simulated robot of the sim service: the in-process loop's physics, camera and grasp task
-(:mod:`services.sim.loop`, :mod:`services.sim.task`), driven by bus commands instead of a local
-controller. No Zenoh here; :mod:`services.sim.service` wires it to the bus.
+"""One simulated robot, the plant of Algorithm 1: a planar arm with an eye-in-hand camera over
+its grasp scene, driven by :class:`~services.bus.messages.JointCommand` s and seen through
+:class:`~services.bus.messages.CameraFrame` s and :class:`~services.bus.messages.JointState` s.
 
-Timing is the in-process loop's: simulated time advances only when the robot acts, by
-``LoopConfig.control_period`` per joint command (and by what a gripper action takes), so a
-command sequence gives the same trajectory whatever the wall-clock rate of the bus. The frame
-published after a command shows the arm where that command left it, and every frame is
-stamped with when the state it shows was reached (:attr:`SimRobot.state_ns`).
+The same class serves the sim service (over the bus, on the wall clock) and the in-process
+harness (:mod:`services.sim.loop`, on simulated time): only ``clock_ns`` differs. No Zenoh.
 
-Each task is an episode, as a run of the in-process loop: on a task's start the scene is reset
-and the arm placed at the start pose drawn for the task's target (or the scene's ``q0``), with
-the target found from the task's prompt (:func:`resolve_target`). The target is needed only to
-judge the grasp (:class:`~services.sim.task.GraspTask`) and to draw that start pose: the model
-alone decides, from the prompt, what the arm servos to.
+Each task is an episode: the scene is reset and the arm placed at the scene's start pose,
+which is drawn from the scene seed alone (:func:`~services.sim.scenes.sample_grasp_scene`),
+never from the prompt. The prompt's referent is resolved (``--target``, or the world's grammar)
+only to *judge* the run at its end (:mod:`services.sim.verdict`) and for the oracle; the robot's
+own grasp judge (:class:`~services.sim.task.GraspTask`) knows only what the fingers hold.
 
 Gripper actions map to the grasp task's phases: ``lower`` (the servo converged), ``close``,
 then ``raise``, which lifts and carries the held object 10 cm (the planar table's stand-in for
-a lift, as the in-process loop does), checking for slip. ``JointState.grasped`` names the held
-object ``<kind>-<id>``.
+a lift), checking for slip. ``JointState.grasped`` names the held object ``<kind>-<id>``.
+The video and error plot are drawn from the :class:`~services.bus.messages.Constraints` the
+servo received (:meth:`SimRobot.on_constraints`), not from a re-composition of the mask.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import logging
 import math
-import re
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -35,57 +32,76 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from services.bus.messages import CameraFrame, JointCommand, JointState, MaskFrame, TaskStatus
-from services.composer.constraints import Composition
+from services.bus.messages import CameraFrame, Constraints, JointCommand, JointState, TaskStatus
+from services.composer.wire import from_message
 from services.sim.arm import IKError
 from services.sim.camera_rig import EyeInHandCamera
-from services.sim.loop import (
-    Frame,
-    GraspRun,
-    LoopConfig,
-    StepRecord,
-    _carry_directions,
-    build_physics,
-    sync_scene,
-)
+from services.sim.episode import Frame, GraspRun, LoopConfig, StepRecord
 from services.sim.oracle import FrameCache
-from services.sim.physics import GripperError
-from services.sim.scenes import GraspScene, _rng_for, sample_start_pose
+from services.sim.physics import ArmPhysics, GripperError
+from services.sim.scenes import MASSES, GraspScene, _rng_for, sample_view_pose
 from services.sim.task import GraspTask, Phase
-from services.world.catalogue import KINDS
+from services.sim.verdict import Verdict, judge
+from services.world.referent import Resolution, object_label, resolve_referent
 from services.world.render import View
-from services.world.scene import Scene
+from services.world.scene import Scene, SceneError, SceneObject
+from services.world.shapes import get_geometry
 
-__all__ = ["Capture", "SimRobot", "TaskRun", "resolve_target"]
+__all__ = ["Capture", "SimRobot", "TaskRun", "build_physics", "sync_scene"]
 
 log = logging.getLogger("promptservo.sim")
 
 
-def _words(text: str) -> str:
-    return " " + " ".join(re.findall(r"[a-z]+", text.lower())) + " "
+def build_physics(scene: Scene, q0: NDArray[np.float64], geometry: Any) -> ArmPhysics:
+    """The arm at ``q0`` with every scene object as a body shaped like its collision outline.
 
-
-def resolve_target(scene: Scene, prompt: str) -> tuple[int | None, str]:
-    """The scene object a prompt names, by the world's vocabulary: a noun of its kind (or a
-    synonym) and, to tell same-kind objects apart, its colour. ``(None, why)`` when no object or
-    several match."""
-    text = _words(prompt)
-    named = []
+    Bodies are named by the object id (as a string) and placed in the object's own frame, so a
+    body's pose *is* the scene object's pose (see :func:`sync_scene`).
+    """
+    physics = ArmPhysics(geometry, q0=q0)
     for obj in scene.objects:
-        kind = KINDS[obj.kind]
-        if any(f" {n.lower()} " in text for n in kind.nouns):
-            named.append(obj)
-    if not named:
-        kinds = ", ".join(f"{o.colour} {KINDS[o.kind].noun}" for o in scene.objects)
-        return None, f"the prompt {prompt!r} names no object of this scene ({kinds})"
-    if len(named) > 1:
-        coloured = [o for o in named if f" {o.colour} " in text]
-        named = coloured or named
-    if len(named) > 1:
-        ids = ", ".join(f"{o.colour} {o.kind} (id {o.id})" for o in named)
-        return None, f"the prompt {prompt!r} matches several objects: {ids}"
-    obj = named[0]
-    return obj.id, f"target: the {obj.colour} {KINDS[obj.kind].noun} (id {obj.id})"
+        local = get_geometry(obj.kind, obj.colour, obj.variant).footprint() * obj.scale
+        try:
+            physics.add_object(
+                str(obj.id), local, (obj.x, obj.y, obj.theta), MASSES.get(obj.kind, 0.15)
+            )
+        except ValueError as exc:
+            raise SceneError(f"object {obj.id} ({obj.kind}): {exc}") from None
+    return physics
+
+
+def sync_scene(scene: Scene, physics: ArmPhysics) -> Scene:
+    """The scene with every object moved to its physics pose (renderer and physics agree)."""
+    objs = []
+    changed = False
+    for obj in scene.objects:
+        x, y, th = (float(v) for v in physics.object_pose(str(obj.id)))
+        if (x, y, th) != (obj.x, obj.y, obj.theta):
+            changed = True
+            obj = SceneObject(obj.id, obj.kind, obj.colour, x, y, th, obj.scale, obj.variant)
+        objs.append(obj)
+    if not changed:
+        return scene
+    try:
+        return Scene(table=scene.table, lighting=scene.lighting, objects=tuple(objs))
+    except SceneError:
+        return scene  # an object beyond the table edge (carried over it): keep the last view
+
+
+def carry_directions(
+    physics: ArmPhysics, distance: float, scene: Scene
+) -> list[tuple[float, float]]:
+    """Carry vectors to try: toward the table's middle first, then back toward the base, then
+    the other ways round (the first the arm can follow is used)."""
+    x, y, h = (float(v) for v in physics.ee_pose())
+    mid = np.array([scene.table.width / 2, scene.table.depth / 2]) - (x, y)
+    n = float(np.linalg.norm(mid))
+    dirs = []
+    if n > 1e-6:
+        dirs.append(mid / n)
+    back = np.array([-math.cos(h), -math.sin(h)])
+    dirs += [back, -back, np.array([-back[1], back[0]]), np.array([back[1], -back[0]])]
+    return [(float(d[0] * distance), float(d[1] * distance)) for d in dirs]
 
 
 @dataclass(frozen=True)
@@ -102,25 +118,29 @@ class Capture:
 
 @dataclass
 class TaskRun:
-    """What the sim records of one task: its target, grasp verdict, video frames and steps."""
+    """What the sim records of one task: its referent, grasp judge, video frames and steps."""
 
     task_id: str
     prompt: str
-    target_id: int | None
-    target_note: str
+    resolution: Resolution
     grasp: bool
     constraints: tuple[str, ...]
     q0: tuple[float, ...]
-    grasp_task: GraspTask | None
-    composer: Any
+    grasp_task: GraspTask
     recorder: Any = None
     records: list[StepRecord] = field(default_factory=list)
     states: list[dict[str, Any]] = field(default_factory=list)
     state: str = "queued"
     segmenter: str = ""
+    converged_at: int | None = None
+    used_constraints: tuple[str, ...] = ()
     t0: float = field(default_factory=time.perf_counter)
     sim_t0: float = 0.0
     out_dir: Path | None = None
+
+    @property
+    def referent_id(self) -> int | None:
+        return self.resolution.object_id
 
 
 class SimRobot:
@@ -135,69 +155,79 @@ class SimRobot:
         size: tuple[int, int] = (224, 224),
         video: bool = True,
         cache: int = 64,
+        clock_ns: Callable[[], int] = time.time_ns,
+        controller_name: str = "broyden (servo service)",
     ) -> None:
         self.robot = robot
         self.gscene = gscene
         self.config = config if config is not None else LoopConfig()
         self.out_dir = out_dir
         self.video = video
+        self.clock_ns = clock_ns
+        self.controller_name = controller_name
         self.camera = EyeInHandCamera(
             self.config.mount, size, self.config.heuristics, self.config.noise_sigma
         )
         self.frames: FrameCache[Capture] = FrameCache(cache)
-        self.names = {str(o.id): f"{o.kind}-{o.id}" for o in gscene.scene.objects}
+        self.names = {str(o.id): object_label(o) for o in gscene.scene.objects}
         self.run: TaskRun | None = None
-        self.state_ns = time.time_ns()
-        """When the robot reached the state it is in (``stamp_ns`` of the frames showing it)."""
-        self._reset(gscene.scene.objects[0].id if gscene.scene.objects else None)
+        g = self.config.geometry
+        if gscene.q0 is not None:
+            q0 = np.asarray(gscene.q0, dtype=np.float64)
+        else:
+            q0 = sample_view_pose(gscene.scene, g, self.camera, _rng_for(gscene.seed, 1))
+        self.q0: tuple[float, ...] = tuple(float(v) for v in q0)
+        """The start pose of every episode: the scene's, never the prompt's."""
+        self._reset()
 
     # ------------------------------------------------------------------ episodes
 
-    def _reset(self, target_id: int | None) -> tuple[float, ...]:
-        g = self.config.geometry
-        scene = self.gscene.scene
-        if self.gscene.q0 is not None:
-            q0 = np.asarray(self.gscene.q0, dtype=np.float64)
-        elif target_id is not None:
-            q0 = sample_start_pose(
-                scene, target_id, g, self.camera, _rng_for(self.gscene.seed, 1, target_id)
-            )
-        else:
-            q0 = self.physics.joint_angles()
-        self.scene = scene
-        self.physics = build_physics(scene, q0, g)
-        seed_tid = -1 if target_id is None else target_id
-        self._noise = (
-            _rng_for(self.gscene.seed, 2, seed_tid) if self.config.noise_sigma > 0 else None
-        )
+    def _reset(self) -> None:
+        self.scene = self.gscene.scene
+        self.physics = build_physics(self.scene, np.asarray(self.q0), self.config.geometry)
+        self._noise = _rng_for(self.gscene.seed, 2) if self.config.noise_sigma > 0 else None
         self._capture: Capture | None = None
-        self.state_ns = time.time_ns()
-        return tuple(float(v) for v in q0)
+        self.state_ns = self.clock_ns()
+        """When the robot reached the state it is in (``stamp_ns`` of the frames showing it)."""
+
+    def start_positions(self) -> dict[int, tuple[float, float]]:
+        """Image positions of the objects' centres in the start view (for left/right prompts)."""
+        from services.sim.arm import forward_kinematics
+
+        pose = forward_kinematics(self.config.geometry, np.asarray(self.q0))
+        pts = self.camera.project(pose, [[o.x, o.y] for o in self.gscene.scene.objects])
+        return {o.id: (float(p[0]), float(p[1])) for o, p in zip(self.gscene.scene.objects, pts,
+                                                                   strict=True)}  # fmt: skip
+
+    def resolve(self, prompt: str, target: int | None = None) -> Resolution:
+        """The prompt's referent: ``target`` when given (``--target``), else the world's grammar
+        over the scene, with left/right taken in the start view."""
+        if target is not None:
+            obj = self.gscene.scene.object(target)
+            return Resolution("resolved", obj.id, (obj.id,), f"{object_label(obj)}, given")
+        return resolve_referent(self.gscene.scene, prompt, positions=self.start_positions())
 
     def begin_task(
-        self, task_id: str, prompt: str, grasp: bool, constraints: tuple[str, ...]
+        self,
+        task_id: str,
+        prompt: str,
+        grasp: bool,
+        constraints: tuple[str, ...],
+        target: int | None = None,
     ) -> str:
-        """A new episode for a task; returns a log line naming the target (or why none)."""
-        from services.composer.service import ComposerState
-
+        """A new episode for a task; returns a log line naming the referent (or why none)."""
         if self.run is not None:
             self.finish(None)
-        tid, note = resolve_target(self.gscene.scene, prompt)
-        if tid is None and self.gscene.q0 is None:
-            q0 = tuple(float(v) for v in self.physics.joint_angles())
-        else:
-            q0 = self._reset(tid)
-        names = constraints or self.config.task.constraints
+        self._reset()
+        resolution = self.resolve(prompt, target)
         run = TaskRun(
             task_id=task_id,
             prompt=prompt,
-            target_id=tid,
-            target_note=note,
+            resolution=resolution,
             grasp=grasp,
-            constraints=tuple(names),
-            q0=q0,
-            grasp_task=GraspTask(str(tid), self.config.task) if tid is not None else None,
-            composer=ComposerState(self.config.heuristics, track_target=self.config.track_target),
+            constraints=tuple(constraints or self.config.task.constraints),
+            q0=self.q0,
+            grasp_task=GraspTask(self.config.task, dict(self.names)),
             sim_t0=self.physics.time,
         )
         if self.out_dir is not None:
@@ -207,20 +237,8 @@ class SimRobot:
                 from services.sim.recording import VideoRecorder
 
                 run.recorder = VideoRecorder(run.out_dir / "video.mp4")
-        from services.bus.messages import TaskSpec
-
-        run.composer.on_task(
-            TaskSpec(
-                robot=self.robot,
-                frame_id=0,
-                task_id=task_id,
-                prompt=prompt,
-                constraints=run.constraints,
-            )  # fmt: skip
-        )
         self.run = run
-        self.state_ns = time.time_ns()  # a new episode, even where nothing was reset
-        return note
+        return f"referent {resolution.status}: {resolution.reason}"
 
     # ------------------------------------------------------------------ sensing
 
@@ -256,13 +274,16 @@ class SimRobot:
         )
 
     def _verdict_fields(self) -> dict[str, Any]:
-        """The active task's id and, once the grasp task has an outcome, its verdict."""
+        """The active task's id, its referent when known and, once the grasp judge has an
+        outcome, its verdict (what the servo ends the task with)."""
         run = self.run
         if run is None:
             return {}
-        task = run.grasp_task
         out: dict[str, Any] = {"task_id": run.task_id}
-        if run.grasp and task is not None and task.outcome is not None:
+        if run.referent_id is not None:
+            out["referent"] = self.names[str(run.referent_id)]
+        task = run.grasp_task
+        if run.grasp and task.outcome is not None:
             o = task.outcome
             out["verdict"] = "succeeded" if o.success else "failed"
             out["verdict_reason"] = o.reason if o.success else f"{o.failure}: {o.reason}"
@@ -290,16 +311,19 @@ class SimRobot:
         )
 
     def oracle_mask(self, frame_id: int, prompt: str) -> NDArray[np.uint8]:
-        """The true visible mask (0/255) of the object ``prompt`` names, in frame ``frame_id``."""
+        """The true visible mask (0/255) of the prompt's referent in frame ``frame_id``: the
+        active task's referent for its own prompt, else what the grammar resolves. An empty
+        mask when the referent is absent or out of view; ``LookupError`` when it is unknown."""
         cap = self.frames.get(frame_id)
         if cap is None:
             have = self.frames.ids()
             span = f"{have[0]}..{have[-1]}" if have else "none"
             raise LookupError(f"{self.robot} frame {frame_id} is no longer cached (have {span})")
-        tid, note = resolve_target(self.gscene.scene, prompt)
-        if tid is None:
-            raise LookupError(note)
-        mask = cap.view.object_masks.get(tid)
+        run = self.run
+        res = run.resolution if run is not None and run.prompt == prompt else self.resolve(prompt)
+        if res.status == "unknown":
+            raise LookupError(res.reason)
+        mask = None if res.object_id is None else cap.view.object_masks.get(res.object_id)
         if mask is None:
             return np.zeros(cap.view.labels.shape, np.uint8)
         return (mask > 0).astype(np.uint8) * 255
@@ -311,23 +335,26 @@ class SimRobot:
         p = self.physics
         period = self.config.control_period
         note: str | None = None
+        if self.run is not None and cmd.task_id not in (None, self.run.task_id):
+            return f"ignored a command of task {cmd.task_id} (active: {self.run.task_id})"
         if cmd.gripper != "none":
             note = self._gripper(cmd.gripper)
             self._capture = None
-            self.state_ns = time.time_ns()
+            self.state_ns = self.clock_ns()
             self._record_still(f"{cmd.gripper}: {note}")
-        elif cmd.hold:
+            return note
+        if cmd.hold:
             p.set_joint_targets(p.joint_angles())
             p.step(period)
         elif cmd.q_target.size:
             if cmd.q_target.shape != (3,):
                 return f"ignored a command with {cmd.q_target.size} joints (this arm has 3)"
-            if self.run is not None and cmd.task_id not in (None, self.run.task_id):
-                return f"ignored a joint command of task {cmd.task_id} (active: {self.run.task_id})"
+            if not np.all(np.isfinite(cmd.q_target)):
+                return f"ignored a command with non-finite joint targets {cmd.q_target.tolist()}"
             p.set_joint_targets(cmd.q_target)
             p.step(period)
         self._capture = None
-        self.state_ns = time.time_ns()
+        self.state_ns = self.clock_ns()
         return note
 
     def _gripper(self, action: str) -> str:
@@ -336,13 +363,14 @@ class SimRobot:
         task = run.grasp_task if run is not None else None
         try:
             if action == "lower":
-                blockers = tuple(self.names.get(b, b) for b in p.gripper_blockers())
+                blockers = tuple(p.gripper_blockers())
                 if task is not None and task.phase is Phase.SERVO:
                     task.servo_ended("converged", "the servo converged and lowers the gripper")
                 if task is not None and task.phase is Phase.LOWER:
                     task.lowered(blockers)
                 if blockers:
-                    return f"refused to lower: the fingers would land on {', '.join(blockers)}"
+                    names = ", ".join(self.names.get(b, b) for b in blockers)
+                    return f"refused to lower: the fingers would land on {names}"
                 p.lower_gripper()
                 return "gripper lowered"
             if action == "close":
@@ -371,7 +399,7 @@ class SimRobot:
         move = None
         errors = []
         dist = self.config.task.carry_distance
-        for dx, dy in _carry_directions(p, dist, self.scene):
+        for dx, dy in carry_directions(p, dist, self.scene):
             try:
                 move = p.carry(dx, dy)
                 break
@@ -396,127 +424,137 @@ class SimRobot:
 
     # ------------------------------------------------------------------ recording
 
+    def _frame(self, cap: Capture, title: str, prob: Any, comp: Any) -> Frame:
+        run = self.run
+        return Frame(
+            step=0 if run is None else len(run.records),
+            title=title,
+            view=cap.view,
+            prob=prob,
+            composition=comp,
+            physics_state=cap.physics_state,
+            camera_footprint=cap.footprint,
+            referent_id=None if run is None else run.referent_id,
+            scene=cap.scene,
+        )
+
     def _record_still(self, title: str) -> None:
-        """A video frame of the current state without a mask (the grasp phases)."""
+        """A video frame of the current state without constraints (the grasp phases)."""
         run = self.run
         if run is None or run.recorder is None:
             return
-        cap = self.capture()
-        run.recorder.add(
-            Frame(
-                step=len(run.records),
-                title=f"{self.robot} {title}"[:64],
-                view=cap.view,
-                prob=None,
-                composition=None,
-                physics_state=cap.physics_state,
-                camera_footprint=cap.footprint,
-                target_id=run.target_id if run.target_id is not None else -1,
-                scene=cap.scene,
-            )
-        )
+        run.recorder.add(self._frame(self.capture(), f"{self.robot} {title}"[:64], None, None))
 
-    def on_mask(self, mask: MaskFrame) -> None:
-        """Record a mask of the active task: one video frame and one step of the error plot."""
+    def on_constraints(self, c: Constraints, prob: NDArray[np.uint8] | None = None) -> None:
+        """Record the constraints of the active task as the servo received them: one step of
+        the error plot and one video frame (with the mask, when the caller has it)."""
         run = self.run
-        if run is None or mask.task_id != run.task_id:
+        if run is None or c.task_id != run.task_id:
             return
-        cap = self.frames.get(mask.source_frame_id)
+        cap = self.frames.get(c.source_frame_id)
         if cap is None:
             return
-        comp: Composition = run.composer.compose(mask)
-        run.segmenter = mask.segmenter
+        if c.found and not run.used_constraints:
+            run.used_constraints = tuple(c.constraints)
+        raw = None if c.raw is None else tuple(float(v) for v in c.raw)
+        par = None
+        if raw is not None and "par" in c.labels:
+            par = float(np.degrees(np.arcsin(np.clip(raw[c.labels.index("par")], -1, 1))))
         step = len(run.records) + 1
-        err = None if comp.error is None else float(np.linalg.norm(comp.error))
         run.records.append(
             StepRecord(
                 step=step,
                 state=run.state,
-                reason="",
+                reason=c.reason,
                 q=tuple(float(v) for v in cap.q),
                 q_cmd=tuple(float(v) for v in cap.q),
                 ee_pose=tuple(float(v) for v in cap.ee_pose),  # type: ignore[arg-type]
-                found=comp.found,
-                labels=comp.labels,
-                raw=None if comp.raw is None else tuple(float(v) for v in comp.raw),
-                error_norm=err,
-                error_px=comp.error_px,
-                par_deg=comp.par_deg,
+                found=c.found,
+                labels=tuple(c.labels),
+                raw=raw,
+                error_norm=float(np.linalg.norm(c.error)) if c.found else None,
+                error_px=c.error_px,
+                par_deg=par,
             )
         )
         if run.recorder is not None:
-            run.recorder.add(
-                Frame(
-                    step=step,
-                    title=f"{self.robot} frame {mask.source_frame_id}: {run.state}",
-                    view=cap.view,
-                    prob=mask.prob.astype(np.float32) / 255.0,
-                    composition=comp,
-                    physics_state=cap.physics_state,
-                    camera_footprint=cap.footprint,
-                    target_id=run.target_id if run.target_id is not None else -1,
-                    scene=cap.scene,
-                )
-            )
+            comp = from_message(c, cap.view.image.shape[:2])
+            p = None if prob is None else prob.astype(np.float32) / 255.0
+            title = f"{self.robot} frame {c.source_frame_id}: {run.state}"
+            run.recorder.add(self._frame(cap, title, p, comp))
 
-    def on_status(self, status: TaskStatus) -> dict[str, Any] | None:
-        """Track the servo's view of the active task; at its end, the run's report."""
+    def on_status(self, status: TaskStatus) -> bool:
+        """Track the servo's view of the active task; True when it ended (then :meth:`finish`
+        writes the report)."""
         run = self.run
         if run is None or status.task_id != run.task_id:
-            return None
+            return False
+        converged = status.state == "grasping" or (
+            status.state == "succeeded" and not run.grasp
+        )
+        if converged and run.converged_at is None:
+            run.converged_at = status.step
         if status.state != run.state:
             run.state = status.state
             run.states.append(
                 {"step": len(run.records), "state": status.state, "reason": status.reason}
             )
-        if status.terminal:
-            return self.finish(status)
-        return None
+        return status.terminal
 
-    def verdict(self, status: TaskStatus | None) -> tuple[bool, str | None, str]:
-        """``(success, failure, reason)``: the grasp task's when it ran to an end, else the
+    def _judgement(self, status: TaskStatus | None) -> tuple[bool, str | None, str]:
+        """``(success, failure, reason)``: the grasp judge's when it ran to an end, else the
         servo's (a task without grasp succeeds when the servo converged)."""
         run = self.run
         assert run is not None
-        task = run.grasp_task
-        if run.grasp and task is not None and task.outcome is not None:
-            o = task.outcome
+        o = run.grasp_task.outcome
+        if run.grasp and o is not None:
             return o.success, o.failure, o.reason
         if status is None:
             return False, "interrupted", "the sim stopped (or a new task began) before its end"
-        if run.grasp and task is None:
-            return False, "unjudged", f"{status.state}: {status.reason}; {run.target_note}"
         if not run.grasp and status.state == "succeeded":
             return True, None, status.reason
-        return False, status.state, status.reason
+        failure = status.state
+        if status.state == "failed" and status.reason.startswith("target lost"):
+            failure = "target_lost"
+        return False, failure, status.reason
 
-    def finish(self, status: TaskStatus | None) -> dict[str, Any]:
-        """Close the active task's recording: video, error plot and ``report.json``."""
+    def verdict(self, status: TaskStatus | None) -> Verdict:
+        """The honest verdict of the active task: the robot's judgement against the referent."""
         run = self.run
         assert run is not None
-        success, failure, reason = self.verdict(status)
+        success, failure, reason = self._judgement(status)
         held = self.physics.held_object
-        obj = self.gscene.scene.object(run.target_id) if run.target_id is not None else None
+        res = run.resolution
+        return judge(
+            success,
+            failure,
+            reason,
+            grasp=run.grasp,
+            grasped=None if held is None else self.names.get(held, held),
+            referent=None if res.object_id is None else self.names[str(res.object_id)],
+            resolution=res,
+        )
+
+    def result(self, status: TaskStatus | None, wall_s: float | None = None) -> GraspRun:
+        """The active task's :class:`GraspRun`."""
+        run = self.run
+        assert run is not None
+        v = self.verdict(status)
         last = next((r for r in reversed(run.records) if r.found), None)
-        extra = {}
-        if "image_size" in {f.name for f in dataclasses.fields(GraspRun)}:
-            extra["image_size"] = self.camera.size
-        graspr = GraspRun(
-            **extra,
-            success=success,
-            reason=reason,
-            failure=failure,
+        return GraspRun(
+            success=v.success,
+            reason=v.reason,
+            failure=v.failure,
+            verdict=v,
             steps=status.step if status is not None else len(run.records),
-            converged_at=None,
+            converged_at=run.converged_at,
             final_error_px=None if last is None else last.error_px,
             final_par_deg=None if last is None else last.par_deg,
-            grasped=held is not None and held == str(run.target_id),
-            held=None if held is None else self.names.get(held, held),
-            target={} if obj is None else {"id": obj.id, "kind": obj.kind, "colour": obj.colour},
             prompt=run.prompt,
             segmenter=run.segmenter or "bus",
-            controller="broyden (servo service)",
-            constraints=run.constraints,
+            image_size=self.camera.size,
+            controller=self.controller_name,
+            constraints=run.used_constraints or run.constraints,
             constraints_requested=run.constraints,
             scene={
                 "source": self.gscene.source,
@@ -527,9 +565,15 @@ class SimRobot:
             records=run.records,
             states=run.states,
             sim_time_s=self.physics.time - run.sim_t0,
-            wall_s=time.perf_counter() - run.t0,
-            notes=[run.target_note],
+            wall_s=time.perf_counter() - run.t0 if wall_s is None else wall_s,
+            notes=[f"referent: {run.resolution.reason}"],
         )
+
+    def finish(self, status: TaskStatus | None) -> dict[str, Any]:
+        """Close the active task's recording: video, error plot and ``report.json``."""
+        run = self.run
+        assert run is not None
+        graspr = self.result(status)
         report = graspr.to_json()
         report["robot"] = self.robot
         report["task_id"] = run.task_id
@@ -546,11 +590,9 @@ class SimRobot:
             if run.records:
                 from services.sim.recording import plot_errors
 
-                if not graspr.target:
-                    graspr.target = {"kind": "unresolved target"}
                 files["plot"] = str(plot_errors(graspr, run.out_dir / "error.png"))
-            report["files"] = files
             path = run.out_dir / "report.json"
+            report["files"] = files
             path.write_text(json.dumps(report, indent=2, default=str) + "\n", encoding="utf-8")
             files["report"] = str(path)
         report["files"] = files

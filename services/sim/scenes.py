@@ -40,7 +40,6 @@ from numpy.typing import NDArray
 from services.sim.arm import ArmGeometry, IKError, inverse_kinematics, wrap_angle
 from services.sim.camera_rig import EyeInHandCamera
 from services.sim.image_model import polygon_moments
-from services.world.camera import homography, unproject
 from services.world.catalogue import KINDS, ROBOT_KINDS
 from services.world.scene import (
     Scene,
@@ -64,7 +63,9 @@ __all__ = [
     "load_grasp_scene",
     "object_axis",
     "sample_grasp_scene",
-    "sample_start_pose",
+    "sample_view_pose",
+    "in_view",
+    "visible_ids",
 ]
 
 #: Typical masses (kg); anything not listed weighs 0.15 kg.
@@ -262,13 +263,60 @@ def _size_for_gripper(
     return float(rng.uniform(lo_fit, hi_fit) / k.nominal_length)
 
 
+VIEW_MARGIN_PX = 4.0
+"""An object counts as in view when its whole outline is this far inside the image."""
+MIN_IN_VIEW = 3
+"""A seed scene's start view shows at least this many objects: the target and two others, as
+in the paper's table-top experiments, so the prompt has something to tell apart."""
+
+
+def in_view(
+    obj: SceneObject, ee_pose: Sequence[float], camera: EyeInHandCamera, margin: float = 4.0
+) -> bool:
+    """Whether the object's whole outline projects ``margin`` px inside the image at ``ee_pose``."""
+    h_px, w_px = camera.size
+    px = camera.project(ee_pose, hull(obj))
+    return bool(
+        px[:, 0].min() >= margin
+        and px[:, 1].min() >= margin
+        and px[:, 0].max() <= w_px - 1 - margin
+        and px[:, 1].max() <= h_px - 1 - margin
+    )
+
+
+def visible_ids(
+    scene: Scene, ee_pose: Sequence[float], camera: EyeInHandCamera, margin: float = VIEW_MARGIN_PX
+) -> list[int]:
+    """Ids of the objects wholly in view from ``ee_pose``."""
+    return [o.id for o in scene.objects if in_view(o, ee_pose, camera, margin)]
+
+
+def _random_view_pose(
+    geometry: ArmGeometry, rng: np.random.Generator, table_w: float, table_d: float
+) -> tuple[tuple[float, float, float], NDArray[np.float64]] | None:
+    """A reachable gripper pose over the table (grasp point at least 12 cm in from the edges,
+    any heading), with its joint angles; None when the draw is not reachable."""
+    x = float(rng.uniform(0.12, table_w - 0.12))
+    y = float(rng.uniform(0.08, table_d - 0.25))
+    h = wrap_angle(_outward(geometry, x, y) + float(rng.uniform(-0.8, 0.8)))
+    elbow = "up" if rng.random() < 0.5 else "down"
+    q = _ik(geometry, (x, y, h), elbow)
+    return None if q is None else ((x, y, h), q)
+
+
 def sample_grasp_scene(
     seed: int,
     geometry: ArmGeometry | None = None,
     camera: EyeInHandCamera | None = None,
     n_objects: tuple[int, int] = (3, 6),
 ) -> GraspScene:
-    """The random grasp scene ``seed:S`` (same seed, same scene)."""
+    """The random grasp scene ``seed:S`` (same seed, same scene, same start pose).
+
+    The start pose is part of the scene and drawn from the seed alone: a reachable camera view
+    is drawn first, then 3-5 objects are placed wholly inside it and up to one more elsewhere on
+    the table (``n_objects`` bounds the total), each graspable across its narrow side. So every
+    run on the scene starts from the same view, whatever it is asked to grasp.
+    """
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise SceneError(f"the scene seed must be an integer >= 0, got {seed!r}")
     g = geometry if geometry is not None else ArmGeometry()
@@ -278,103 +326,80 @@ def sample_grasp_scene(
     lighting = sample_lighting(rng)
     lo, hi = n_objects
     n = int(rng.integers(lo, hi + 1))
-    kinds = [str(k) for k in rng.permutation(list(ROBOT_KINDS))]
-    objects: list[SceneObject] = []
-    hulls: list[NDArray[np.float64]] = []
-    for kind in kinds:
-        if len(objects) == n:
-            break
-        colour = str(rng.choice(list(KINDS[kind].colours)))
-        variant = int(rng.integers(0, N_VARIANTS))
-        scale = _size_for_gripper(kind, colour, variant, g, rng)
-        for _ in range(80):
-            cand = SceneObject(
-                len(objects),
-                kind,
-                colour,
-                float(rng.uniform(0.06, table.width - 0.06)),
-                float(rng.uniform(0.06, table.depth - 0.06)),
-                float(rng.uniform(-math.pi, math.pi)),
-                scale,
-                variant,
-            )
-            h = hull(cand)
-            if h[:, 0].min() < 0.02 or h[:, 1].min() < 0.02:
-                continue
-            if h[:, 0].max() > table.width - 0.02 or h[:, 1].max() > table.depth - 0.02:
-                continue
-            if any(_hull_distance(h, other) < OBJECT_GAP for other in hulls):
-                continue
-            if not _grasp_options(cand, g):
-                continue
-            trial = Scene(table=table, lighting=lighting, objects=(*objects, cand))
-            try:
-                sample_start_pose(trial, cand.id, g, cam, _rng_for(seed, 1, cand.id), tries=40)
-            except SceneError:
-                continue
-            objects.append(cand)
-            hulls.append(h)
-            break
-    if len(objects) < lo:
-        raise SceneError(f"seed {seed}: could place only {len(objects)} objects (need {lo})")
-    scene = Scene(table=table, lighting=lighting, objects=tuple(objects))
-    return GraspScene(scene=scene, q0=None, source=f"seed:{seed}", seed=seed)
+    n_view = min(n, int(rng.integers(MIN_IN_VIEW, 6)))
+    for _ in range(60):
+        drawn = _random_view_pose(g, rng, table.width, table.depth)
+        if drawn is None:
+            continue
+        pose, q0 = drawn
+        fp = cam.footprint(pose)
+        lo_xy, hi_xy = fp.min(0), fp.max(0)
+        objects: list[SceneObject] = []
+        hulls: list[NDArray[np.float64]] = []
+        for kind in (str(k) for k in rng.permutation(list(ROBOT_KINDS))):
+            if len(objects) == n:
+                break
+            want_view = len(objects) < n_view
+            colour = str(rng.choice(list(KINDS[kind].colours)))
+            variant = int(rng.integers(0, N_VARIANTS))
+            scale = _size_for_gripper(kind, colour, variant, g, rng)
+            for _ in range(40):
+                if want_view:
+                    x, y = rng.uniform(lo_xy, hi_xy)
+                else:
+                    x = rng.uniform(0.06, table.width - 0.06)
+                    y = rng.uniform(0.06, table.depth - 0.06)
+                cand = SceneObject(
+                    len(objects), kind, colour, float(x), float(y),
+                    float(rng.uniform(-math.pi, math.pi)), scale, variant,
+                )  # fmt: skip
+                h = hull(cand)
+                if h[:, 0].min() < 0.02 or h[:, 1].min() < 0.02:
+                    continue
+                if h[:, 0].max() > table.width - 0.02 or h[:, 1].max() > table.depth - 0.02:
+                    continue
+                if in_view(cand, pose, cam, VIEW_MARGIN_PX) != want_view:
+                    continue
+                if any(_hull_distance(h, other) < OBJECT_GAP for other in hulls):
+                    continue
+                if not _grasp_options(cand, g):
+                    continue
+                objects.append(cand)
+                hulls.append(h)
+                break
+        if len(objects) >= lo and len(visible_ids(Scene(table, lighting, tuple(objects)), pose,
+                                                  cam)) >= MIN_IN_VIEW:  # fmt: skip
+            scene = Scene(table=table, lighting=lighting, objects=tuple(objects))
+            q = tuple(float(v) for v in q0)
+            return GraspScene(scene=scene, q0=q, source=f"seed:{seed}", seed=seed)  # type: ignore[arg-type]
+    raise SceneError(f"seed {seed}: found no view with {MIN_IN_VIEW} objects in it")
 
 
-def sample_start_pose(
+def sample_view_pose(
     scene: Scene,
-    target_id: int,
     geometry: ArmGeometry,
     camera: EyeInHandCamera,
     rng: np.random.Generator,
-    tries: int = 300,
-    round_target: bool | None = None,
+    tries: int = 400,
 ) -> NDArray[np.float64]:
-    """Joint angles that show the whole target in view, from which a grasp is reachable.
-
-    The target appears at a random pixel in the upper-middle of the image (u in [W/4, 3W/4],
-    v in [H/5, 3H/5]: the servo has to bring it down to the grasp point at 4H/5) with the
-    gripper heading within 50 degrees of a grasp heading on the same elbow branch as a feasible
-    grasp; ``round_target`` (default: the outline's axis ratio below 1.2) means any heading.
-    """
-    obj = scene.object(target_id)
-    if round_target is None:
-        _, length, width = _local_axis(obj.kind, obj.colour, obj.variant % N_VARIANTS)
-        round_target = length / max(width, 1e-9) < 1.2
-    h_px, w_px = camera.size
-    outline = hull(obj)
-    options = _grasp_options(obj, geometry)
-    if not options:
-        raise SceneError(
-            f"object {obj.id} ({obj.kind}) at ({obj.x:.3f}, {obj.y:.3f}) cannot be grasped "
-            "across its narrow side from any reachable pose: move it"
-        )
+    """Joint angles of a start view drawn from ``rng`` alone (never from a prompt) showing as
+    many of the scene's objects as possible, up to :data:`MIN_IN_VIEW` (for scenes given
+    without ``q0``)."""
+    best: tuple[int, NDArray[np.float64]] | None = None
+    want = min(MIN_IN_VIEW, len(scene.objects))
     for _ in range(tries):
-        hg, elbow = options[0] if rng.random() < 0.7 else options[int(rng.integers(len(options)))]
-        if round_target:
-            h0 = wrap_angle(_outward(geometry, obj.x, obj.y) + rng.uniform(-0.6, 0.6))
-        else:
-            h0 = wrap_angle(hg + math.radians(rng.uniform(-50.0, 50.0)))
-        u = rng.uniform(0.25, 0.75) * w_px
-        v = rng.uniform(0.2, 0.6) * h_px
-        # where the target's centre appears relative to the grasp point, for this heading
-        at_origin = camera.pose((0.0, 0.0, h0))
-        rel = unproject(homography(at_origin, camera.size, fov_deg=camera.mount.fov_deg), [[u, v]])
-        g0 = (obj.x - rel[0, 0], obj.y - rel[0, 1], h0)
-        q0 = _ik(geometry, g0, elbow)
-        if q0 is None:
+        drawn = _random_view_pose(geometry, rng, scene.table.width, scene.table.depth)
+        if drawn is None:
             continue
-        px = camera.project(g0, outline)
-        m = 4.0
-        if px[:, 0].min() < m or px[:, 1].min() < m:
-            continue
-        if px[:, 0].max() > w_px - 1 - m or px[:, 1].max() > h_px - 1 - m:
-            continue
-        return q0
-    raise SceneError(
-        f"found no start pose with the {obj.kind} (id {obj.id}) at ({obj.x:.3f}, {obj.y:.3f}) "
-        f"in view after {tries} tries: move it closer to the middle of the arm's reach"
-    )
+        pose, q = drawn
+        seen = len(visible_ids(scene, pose, camera))
+        if best is None or seen > best[0]:
+            best = (seen, q)
+            if seen >= want:
+                break
+    if best is None:
+        raise SceneError("found no reachable start pose over the table")
+    return best[1]
 
 
 # -------------------------------------------------------------------------------- JSON

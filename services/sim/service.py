@@ -1,5 +1,5 @@
 """The sim service: N simulated robots on the bus, each a :class:`~services.sim.robot.SimRobot`
-(the in-process loop's physics, eye-in-hand camera and grasp task).
+(the plant of the in-process harness: physics, eye-in-hand camera, grasp judge, verdict).
 
 Bus wiring:
 
@@ -9,8 +9,9 @@ Bus wiring:
   the pipeline runs in lockstep with the physics as the in-process loop does;
 * subscribes ``.../command`` (FIFO: every command applied, in order), ``.../task`` (each task
   starts an episode; see :mod:`services.sim.robot`), ``.../status`` (the servo's verdict ends
-  the recording) and ``.../mask`` (video frames and the error plot);
-* answers ``promptservo/oracle/<robot>`` with ground-truth masks (:mod:`services.sim.oracle`);
+  the recording), ``.../constraints`` (video frames and the error plot: what the servo
+  received) and ``.../mask`` (to tint those frames);
+* answers ``promptservo/oracle/<robot>`` with ground-truth masks of the prompt's referent;
 * liveliness ``promptservo/alive/sim/<instance>``; the robot ids are ``robot-0`` ..
   ``robot-{N-1}``, robot ``i`` over the scene ``seed:S+i`` (or the scene file for all).
 
@@ -30,6 +31,7 @@ from pathlib import Path
 from services.bus import keys
 from services.bus.messages import (
     TERMINAL_STATES,
+    Constraints,
     FrameCounter,
     JointCommand,
     MaskFrame,
@@ -170,6 +172,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace, stop: threading.Event) -> int:
+    from services.bus.keys import oracle_key
     from services.bus.runtime import (
         FifoSubscriber,
         LatestSubscriber,
@@ -182,8 +185,7 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
         serve_info,
     )
     from services.bus.session import open_session
-    from services.sim.loop import LoopConfig
-    from services.sim.oracle import oracle_key
+    from services.sim.episode import LoopConfig
     from services.sim.robot import SimRobot
     from services.sim.scenes import load_grasp_scene
     from services.world.scene import SceneError
@@ -219,6 +221,10 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
     tasks = FifoSubscriber(session, keys.all_robots_key("task"), TaskSpec)
     statuses = FifoSubscriber(session, keys.all_robots_key("status"), TaskStatus, capacity=1024)
     masks = LatestSubscriber(session, keys.all_robots_key("mask"), MaskFrame, capacity=64)
+    constraints = FifoSubscriber(
+        session, keys.all_robots_key("constraints"), Constraints, capacity=1024
+    )
+    last_masks: dict[str, MaskFrame] = {}  # per robot, to tint the video under its constraints
     lock = threading.Lock()  # the oracle answers from its own threads
 
     def oracle(rid: str):  # type: ignore[no-untyped-def]
@@ -332,21 +338,28 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
                 publish(rid, camera=True)
                 next_due[rid] = time.time_ns() + period_ns
             while (mask := masks.try_recv()) is not None:
-                robot = robots.get(mask.robot)
-                if robot is not None:
-                    try:
-                        with lock:
-                            robot.on_mask(mask)
-                    except Exception:
-                        log.exception("%s: recording a mask failed", mask.robot,
-                                      extra=log_ids(mask.robot, mask.task_id))  # fmt: skip
+                last_masks[mask.robot] = mask
+            while (cons := constraints.try_recv()) is not None:
+                robot = robots.get(cons.robot)
+                if robot is None:
+                    continue
+                m = last_masks.get(cons.robot)
+                prob = (
+                    m.prob if m is not None and m.source_frame_id == cons.source_frame_id else None
+                )
+                try:
+                    with lock:
+                        robot.on_constraints(cons, prob)
+                except Exception:
+                    log.exception("%s: recording constraints failed", cons.robot,
+                                  extra=log_ids(cons.robot, cons.task_id))  # fmt: skip
             while (st := statuses.try_recv()) is not None:
                 robot = robots.get(st.robot)
                 if robot is None:
                     continue
                 try:
                     with lock:
-                        report = robot.on_status(st)
+                        report = robot.finish(st) if robot.on_status(st) else None
                 except Exception:  # a recording failure must not stop the robot
                     log.exception("%s: recording task %s failed", st.robot, st.task_id,
                                   extra=log_ids(st.robot, st.task_id))  # fmt: skip
@@ -357,6 +370,9 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
                         "success" if report["success"] else str(report.get("failure") or "unknown")
                     ).inc()
                     verdict = "success" if report["success"] else f"failed ({report['failure']})"
+                    verdict += {True: ", correct object", False: ", wrong object"}.get(
+                        report["correct"], ", referent unknown"
+                    )
                     where = ", ".join(f"{k} {v}" for k, v in report["files"].items())
                     log.info("%s task %s: %s: %s; %s", st.robot, st.task_id, verdict,
                              report["reason"], where or "no files",
@@ -383,7 +399,7 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
                 except Exception:
                     log.exception("%s: closing the recording failed", robot.robot,
                                   extra=log_ids(robot.robot))  # fmt: skip
-        for closable in (commands, tasks, statuses, masks, info, *responders):
+        for closable in (commands, tasks, statuses, masks, constraints, info, *responders):
             closable.close()
         for pub in (*cams.values(), *joints.values()):
             pub.close()

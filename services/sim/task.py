@@ -6,17 +6,18 @@ Phases, in order; each ends the task with a failure when its check does not hold
             target_lost -> target_lost, failed -> controller_failed (out_of_reach when a joint
             is pinned at its limit)
     lower   the open fingers come down beside the target; landing on something -> blocked
-    close   the fingers close; nothing between both -> closed_on_nothing, another object
-            -> wrong_object
+    close   the fingers close; nothing between both -> closed_on_nothing
     lift    the gripper rises with what it holds
     carry   the grasp point moves ``carry_distance`` (10 cm); no path -> out_of_reach; the
             object no longer held -> dropped; it shifted in the gripper beyond the slip
             tolerance -> slipped
     succeeded
 
-The simulator loop performs each action and reports the observation here; this module decides,
-so the criteria are testable without physics. Line constraints on a round target (the mask's
-principal axis undefined) are dropped by :func:`select_constraints`: any heading grasps a disc.
+This judges the grasp as a robot can: whether *an* object was grasped and carried without
+slipping. It does not know what the prompt meant; whether the grasped object is the prompt's
+referent is the verdict's business (:mod:`services.sim.verdict`), so what is grasped follows
+from the model's masks alone. The simulator performs each action and reports the observation
+here; this module decides, so the criteria are testable without physics.
 """
 
 from __future__ import annotations
@@ -25,7 +26,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from enum import Enum
 
-from services.composer.constraints import CONSTRAINTS
+from services.composer.registry import DEFAULT_CONSTRAINTS, check_constraints
+from services.composer.tracking import ROUND_ELONGATION
 
 __all__ = [
     "FAILURES",
@@ -33,21 +35,18 @@ __all__ = [
     "Outcome",
     "Phase",
     "TaskConfig",
-    "select_constraints",
 ]
 
-#: Every failure code a grasp can end with.
+#: Every failure code the robot's own grasp judge can end with.
 FAILURES: tuple[str, ...] = (
     "target_lost",
     "controller_failed",
     "out_of_reach",
     "blocked",
     "closed_on_nothing",
-    "wrong_object",
     "dropped",
     "slipped",
 )
-_LINE = frozenset({"p2l", "l2l", "par"})
 
 
 class Phase(Enum):
@@ -70,50 +69,20 @@ class TaskConfig:
     most ``slip_tol_m`` / ``slip_tol_rad`` in the gripper frame meanwhile; ``round_elongation``
     is the axis ratio below which a target counts as round (line constraints dropped)."""
 
-    constraints: tuple[str, ...] = ("p2p", "par")
+    constraints: tuple[str, ...] = DEFAULT_CONSTRAINTS
     carry_distance: float = 0.10
     slip_tol_m: float = 0.005
     slip_tol_rad: float = 0.05
-    round_elongation: float = 1.2
+    round_elongation: float = ROUND_ELONGATION
 
     def __post_init__(self) -> None:
-        names = tuple(self.constraints)
-        object.__setattr__(self, "constraints", names)
-        if not names:
-            raise ValueError(f"give at least one constraint; valid: {list(CONSTRAINTS)}")
-        unknown = [n for n in names if n not in CONSTRAINTS]
-        if unknown:
-            raise ValueError(f"unknown constraint(s) {unknown}; valid: {list(CONSTRAINTS)}")
-        if len(set(names)) != len(names):
-            raise ValueError(f"constraint list has duplicates: {list(names)}")
+        object.__setattr__(self, "constraints", check_constraints(self.constraints))
         if not self.carry_distance > 0:
             raise ValueError(f"carry_distance must be > 0 m, got {self.carry_distance}")
         if not (self.slip_tol_m > 0 and self.slip_tol_rad > 0):
             raise ValueError("slip tolerances must be > 0")
         if not self.round_elongation >= 1.0:
             raise ValueError(f"round_elongation must be >= 1, got {self.round_elongation}")
-
-
-def select_constraints(
-    requested: Sequence[str], elongation: float | None, round_elongation: float
-) -> tuple[tuple[str, ...], str]:
-    """The constraints to servo on, and a note when some were dropped.
-
-    ``elongation`` is the first frame's mask axis ratio (None if no target was seen: keep the
-    request). A round target has no principal line, so p2l/l2l/par would be noise; they are
-    dropped when a point constraint remains, else the request is kept (and will fail as lost).
-    """
-    req = tuple(requested)
-    if elongation is None or elongation >= round_elongation:
-        return req, ""
-    kept = tuple(n for n in req if n not in _LINE)
-    if not kept:
-        return req, ""
-    dropped = [n for n in req if n in _LINE]
-    return kept, (
-        f"target looks round (axis ratio {elongation:.2f} < {round_elongation:g}): "
-        f"dropped {', '.join(dropped)} (any heading grasps it)"
-    )
 
 
 @dataclass(frozen=True)
@@ -125,23 +94,24 @@ class Outcome:
 
 @dataclass
 class GraspTask:
-    """Feed each phase's observation; read :attr:`phase` and, at the end, :attr:`outcome`."""
+    """Feed each phase's observation; read :attr:`phase`, :attr:`held` and, at the end,
+    :attr:`outcome`."""
 
-    target: str
     config: TaskConfig = field(default_factory=TaskConfig)
     labels: dict[str, str] = field(default_factory=dict)
-    """Object id -> how to call it in reasons (e.g. "banana (id 2)"); the id itself if absent."""
+    """Object id -> how to call it in reasons (e.g. "banana-2"); the id itself if absent."""
     phase: Phase = Phase.SERVO
     outcome: Outcome | None = None
+    held: str | None = None
+    """The object the fingers closed on (its id), once they did."""
     history: list[tuple[str, str]] = field(default_factory=list)
     """(phase, note) for every phase entered, for the timeline."""
 
     def __post_init__(self) -> None:
-        self.history.append((self.phase.value, "servoing toward the target"))
+        self.history.append((self.phase.value, "servoing toward the masked object"))
 
     def _name(self, object_id: str) -> str:
-        name = self.labels.get(object_id, repr(object_id))
-        return f"{name}, the target" if object_id == self.target else name
+        return self.labels.get(object_id, repr(object_id))
 
     def _to(self, phase: Phase, note: str) -> Phase:
         self.phase = phase
@@ -173,17 +143,13 @@ class GraspTask:
         if blockers:
             names = "; ".join(self._name(b) for b in blockers)
             return self._fail("blocked", f"the fingers would land on {names}")
-        return self._to(Phase.CLOSE, "gripper lowered around the target")
+        return self._to(Phase.CLOSE, "gripper lowered")
 
     def closed(self, held: str | None, reason: str) -> Phase:
         self._expect(Phase.CLOSE)
         if held is None:
             return self._fail("closed_on_nothing", f"closed without a grasp: {reason}")
-        if held != self.target:
-            return self._fail(
-                "wrong_object",
-                f"grasped the wrong object {self._name(held)} instead of {self._name(self.target)}",
-            )
+        self.held = held
         return self._to(Phase.LIFT, f"holding {self._name(held)}")
 
     def lifted(self) -> Phase:
@@ -198,17 +164,19 @@ class GraspTask:
         """After the carry: what is held, and the largest drift of it in the gripper frame."""
         self._expect(Phase.CARRY)
         cfg = self.config
-        if held != self.target:
-            return self._fail("dropped", "the target was not held after the carry")
+        assert self.held is not None
+        name = self._name(self.held)
+        if held != self.held:
+            return self._fail("dropped", f"{name} was not held after the carry")
         if slip_m > cfg.slip_tol_m or slip_rad > cfg.slip_tol_rad:
             return self._fail(
                 "slipped",
-                f"the target slipped {1000 * slip_m:.1f} mm / {slip_rad:.3f} rad in the gripper "
+                f"{name} slipped {1000 * slip_m:.1f} mm / {slip_rad:.3f} rad in the gripper "
                 f"(tolerance {1000 * cfg.slip_tol_m:g} mm / {cfg.slip_tol_rad:g} rad)",
             )
         self.outcome = Outcome(
             True,
             None,
-            f"grasped the target and carried it {100 * cfg.carry_distance:g} cm without slipping",
+            f"grasped {name} and carried it {100 * cfg.carry_distance:g} cm without slipping",
         )
         return self._to(Phase.SUCCEEDED, self.outcome.reason)

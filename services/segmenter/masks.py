@@ -1,0 +1,43 @@
+"""A probability map as the bus's :class:`~services.bus.messages.MaskFrame`: the one rule (×255,
+rounded, clipped) the segmenter service and the sim's in-process harness share. Pure numpy."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from services.bus.messages import CameraFrame, MaskFrame
+
+__all__ = ["mask_frame", "quantise"]
+
+
+def quantise(prob: np.ndarray) -> np.ndarray:
+    """A [0, 1] probability map as uint8 ×255 (what travels); NaN counts as 0."""
+    p = np.nan_to_num(np.asarray(prob, dtype=np.float32), nan=0.0, posinf=1.0, neginf=0.0)
+    return np.clip(np.rint(p * 255.0), 0, 255).astype(np.uint8)
+
+
+def mask_frame(
+    frame: CameraFrame,
+    prob: np.ndarray,
+    *,
+    prompt: str,
+    segmenter: str,
+    frame_id: int,
+    done_ns: int,
+    task_id: str | None,
+    encoding: str = "png",
+) -> MaskFrame:
+    """The mask of ``frame`` for ``prompt``; ``done_ns`` is when the forward pass ended."""
+    return MaskFrame(
+        robot=frame.robot,
+        frame_id=frame_id,
+        stamp_ns=done_ns,
+        source_frame_id=frame.frame_id,
+        source_stamp_ns=frame.stamp_ns,
+        prob=quantise(prob),
+        prompt=prompt,
+        segmenter=segmenter,
+        latency_ms=max(0.0, (done_ns - frame.stamp_ns) / 1e6),
+        task_id=task_id,
+        encoding=encoding,  # type: ignore[arg-type]
+    )
