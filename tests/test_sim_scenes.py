@@ -21,9 +21,11 @@ from services.sim.scenes import (
     hull,
     load_grasp_scene,
     sample_grasp_scene,
-    sample_start_pose,
+    sample_view_pose,
+    visible_ids,
 )
-from services.sim.task import FAILURES, GraspTask, Phase, TaskConfig, select_constraints
+from services.composer.tracking import select_constraints
+from services.sim.task import FAILURES, GraspTask, Phase, TaskConfig
 from services.world import ROBOT_KINDS, SceneError
 
 
@@ -53,16 +55,26 @@ def test_seed_scenes_are_deterministic() -> None:
     assert a == b and a != sample_grasp_scene(12)
 
 
-def test_start_pose_shows_the_whole_target(seed_scenes) -> None:
+def test_the_start_pose_is_the_scenes_and_shows_three_objects_or_more(seed_scenes) -> None:
     geom, cam = ArmGeometry(), EyeInHandCamera()
-    gs = seed_scenes[0]
-    for obj in gs.scene.objects:
-        q0 = sample_start_pose(gs.scene, obj.id, geom, cam, np.random.default_rng(obj.id))
-        assert geom.within_limits(q0)
-        px = cam.project(forward_kinematics(geom, q0), hull(obj))
-        assert px.min() >= 0 and px[:, 0].max() <= 223 and px[:, 1].max() <= 223
-        view = cam.render(gs.scene, forward_kinematics(geom, q0))
-        assert view.visible_pixels()[obj.id] > 200
+    for gs in seed_scenes:
+        assert gs.q0 is not None and geom.within_limits(np.asarray(gs.q0))
+        pose = forward_kinematics(geom, np.asarray(gs.q0))
+        seen = visible_ids(gs.scene, pose, cam)
+        assert len(seen) >= 3
+        view = cam.render(gs.scene, pose)
+        for i in seen:
+            px = cam.project(pose, hull(gs.scene.object(i)))
+            assert px.min() >= 0 and px[:, 0].max() <= 223 and px[:, 1].max() <= 223
+            assert view.visible_pixels()[i] > 200
+
+
+def test_a_scene_without_q0_gets_a_view_drawn_from_its_seed(seed_scenes) -> None:
+    geom, cam = ArmGeometry(), EyeInHandCamera()
+    scene = seed_scenes[0].scene
+    a = sample_view_pose(scene, geom, cam, np.random.default_rng(3))
+    assert np.array_equal(a, sample_view_pose(scene, geom, cam, np.random.default_rng(3)))
+    assert len(visible_ids(scene, forward_kinematics(geom, a), cam)) >= 1
 
 
 def test_missing_target_kind_is_a_clear_error_listing_the_scene(seed_scenes) -> None:
@@ -140,10 +152,10 @@ def test_bad_scene_specs() -> None:
 
 
 def test_a_grasp_succeeds_only_when_every_check_holds() -> None:
-    t = GraspTask("3")
+    t = GraspTask()
     assert t.servo_ended("converged", "|e| small") is Phase.LOWER
     assert t.lowered(()) is Phase.CLOSE
-    assert t.closed("3", "holding") is Phase.LIFT
+    assert t.closed("3", "holding") is Phase.LIFT and t.held == "3"
     assert t.lifted() is Phase.CARRY
     assert t.carried("3", 0.001, 0.01) is Phase.SUCCEEDED
     assert t.outcome.success and t.outcome.failure is None
@@ -151,7 +163,7 @@ def test_a_grasp_succeeds_only_when_every_check_holds() -> None:
 
 
 def _fail(steps) -> str:
-    t = GraspTask("3", TaskConfig())
+    t = GraspTask(TaskConfig())
     for name, args in steps:
         getattr(t, name)(*args)
     assert t.phase is Phase.FAILED and not t.outcome.success
@@ -167,13 +179,13 @@ def test_every_other_ending_fails_with_its_reason() -> None:
     assert _fail([("servo_ended", ("failed", "stall", True))]) == "out_of_reach"
     assert _fail([conv, ("lowered", (("1",),))]) == "blocked"
     assert _fail([conv, low, ("closed", (None, "closed on nothing"))]) == "closed_on_nothing"
-    assert _fail([conv, low, ("closed", ("1", "holding '1'"))]) == "wrong_object"
+    assert "wrong_object" not in FAILURES  # the robot cannot know: the verdict decides
     assert _fail([conv, low, grab, lift, ("no_carry_path", ("IK",))]) == "out_of_reach"
     assert _fail([conv, low, grab, lift, ("carried", (None, 0.0, 0.0))]) == "dropped"
     assert _fail([conv, low, grab, lift, ("carried", ("3", 0.02, 0.0))]) == "slipped"
     assert _fail([conv, low, grab, lift, ("carried", ("3", 0.0, 0.2))]) == "slipped"
     with pytest.raises(RuntimeError, match="not 'close'"):
-        GraspTask("3").closed("3", "")
+        GraspTask().closed("3", "")
 
 
 def test_line_constraints_are_dropped_only_for_round_targets() -> None:

@@ -506,17 +506,23 @@ class SimRobot:
         servo's (a task without grasp succeeds when the servo converged)."""
         run = self.run
         assert run is not None
-        o = run.grasp_task.outcome
+        task = run.grasp_task
+        if status is not None and task.phase is Phase.SERVO and status.state == "failed":
+            # the servo gave up before any grasp: the judge names why, as the robot sees it
+            lost = status.reason.startswith("target lost")
+            g = self.config.geometry
+            q = self.physics.joint_angles()
+            at_limit = bool(np.any(q <= g.lower + 2e-3) or np.any(q >= g.upper - 2e-3))
+            why = status.reason.removeprefix("target lost: ")
+            task.servo_ended("target_lost" if lost else "failed", why, at_limit)
+        o = task.outcome
         if run.grasp and o is not None:
             return o.success, o.failure, o.reason
         if status is None:
             return False, "interrupted", "the sim stopped (or a new task began) before its end"
         if not run.grasp and status.state == "succeeded":
             return True, None, status.reason
-        failure = status.state
-        if status.state == "failed" and status.reason.startswith("target lost"):
-            failure = "target_lost"
-        return False, failure, status.reason
+        return False, status.state, status.reason
 
     def verdict(self, status: TaskStatus | None) -> Verdict:
         """The honest verdict of the active task: the robot's judgement against the referent."""

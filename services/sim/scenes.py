@@ -40,6 +40,7 @@ from numpy.typing import NDArray
 from services.sim.arm import ArmGeometry, IKError, inverse_kinematics, wrap_angle
 from services.sim.camera_rig import EyeInHandCamera
 from services.sim.image_model import polygon_moments
+from services.world.camera import unproject
 from services.world.catalogue import KINDS, ROBOT_KINDS
 from services.world.scene import (
     Scene,
@@ -265,6 +266,10 @@ def _size_for_gripper(
 
 VIEW_MARGIN_PX = 4.0
 """An object counts as in view when its whole outline is this far inside the image."""
+VIEW_BOX_U = (0.15, 0.85)
+VIEW_BOX_V = (0.1, 0.62)
+"""Where (fractions of the image width and height) the centres of a seed scene's objects in
+view are drawn: above the grasp point at 4H/5, so the servo has the whole approach to make."""
 MIN_IN_VIEW = 3
 """A seed scene's start view shows at least this many objects: the target and two others, as
 in the paper's table-top experiments, so the prompt has something to tell apart."""
@@ -293,15 +298,25 @@ def visible_ids(
 
 def _random_view_pose(
     geometry: ArmGeometry, rng: np.random.Generator, table_w: float, table_d: float
-) -> tuple[tuple[float, float, float], NDArray[np.float64]] | None:
+) -> tuple[tuple[float, float, float], NDArray[np.float64], str] | None:
     """A reachable gripper pose over the table (grasp point at least 12 cm in from the edges,
-    any heading), with its joint angles; None when the draw is not reachable."""
+    heading within 45 degrees of pointing away from the base), its joint angles and elbow
+    branch; None when the draw is not reachable."""
     x = float(rng.uniform(0.12, table_w - 0.12))
     y = float(rng.uniform(0.08, table_d - 0.25))
     h = wrap_angle(_outward(geometry, x, y) + float(rng.uniform(-0.8, 0.8)))
     elbow = "up" if rng.random() < 0.5 else "down"
     q = _ik(geometry, (x, y, h), elbow)
-    return None if q is None else ((x, y, h), q)
+    return None if q is None else ((x, y, h), q, elbow)
+
+
+def _graspable_from(obj: SceneObject, geometry: ArmGeometry, heading: float, elbow: str) -> bool:
+    """Whether a grasp of ``obj`` within 60 degrees of ``heading`` is reachable on the same
+    elbow branch: the servo can get there from the view without flipping the elbow."""
+    return any(
+        e == elbow and abs(wrap_angle(hg - heading)) <= math.radians(60.0)
+        for hg, e in _grasp_options(obj, geometry)
+    )
 
 
 def sample_grasp_scene(
@@ -313,9 +328,11 @@ def sample_grasp_scene(
     """The random grasp scene ``seed:S`` (same seed, same scene, same start pose).
 
     The start pose is part of the scene and drawn from the seed alone: a reachable camera view
-    is drawn first, then 3-5 objects are placed wholly inside it and up to one more elsewhere on
-    the table (``n_objects`` bounds the total), each graspable across its narrow side. So every
-    run on the scene starts from the same view, whatever it is asked to grasp.
+    is drawn first, then 3-5 objects are laid out wholly inside it (centres in the upper middle
+    of the image, long axes within 50 degrees of its vertical, as a table set for the robot)
+    and the rest elsewhere on the table (``n_objects`` bounds the total), each graspable across
+    its narrow side. So every run on the scene starts from the same view, whatever it is asked
+    to grasp.
     """
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise SceneError(f"the scene seed must be an integer >= 0, got {seed!r}")
@@ -331,9 +348,7 @@ def sample_grasp_scene(
         drawn = _random_view_pose(g, rng, table.width, table.depth)
         if drawn is None:
             continue
-        pose, q0 = drawn
-        fp = cam.footprint(pose)
-        lo_xy, hi_xy = fp.min(0), fp.max(0)
+        pose, q0, elbow = drawn
         objects: list[SceneObject] = []
         hulls: list[NDArray[np.float64]] = []
         for kind in (str(k) for k in rng.permutation(list(ROBOT_KINDS))):
@@ -343,15 +358,23 @@ def sample_grasp_scene(
             colour = str(rng.choice(list(KINDS[kind].colours)))
             variant = int(rng.integers(0, N_VARIANTS))
             scale = _size_for_gripper(kind, colour, variant, g, rng)
+            axis = _local_axis(kind, colour, variant)[0]
             for _ in range(40):
                 if want_view:
-                    x, y = rng.uniform(lo_xy, hi_xy)
+                    # laid out for the robot, as on the paper's table top: in the upper middle
+                    # of the view, the long axis within 50 degrees of the view's vertical
+                    u = rng.uniform(*VIEW_BOX_U) * cam.size[1]
+                    v = rng.uniform(*VIEW_BOX_V) * cam.size[0]
+                    x, y = unproject(cam.homography(pose), [[u, v]])[0]
+                    theta = pose[2] - axis + math.radians(rng.uniform(-50.0, 50.0))
+                    theta += math.pi * int(rng.integers(2))
                 else:
                     x = rng.uniform(0.06, table.width - 0.06)
                     y = rng.uniform(0.06, table.depth - 0.06)
+                    theta = rng.uniform(-math.pi, math.pi)
                 cand = SceneObject(
                     len(objects), kind, colour, float(x), float(y),
-                    float(rng.uniform(-math.pi, math.pi)), scale, variant,
+                    float(wrap_angle(theta)), scale, variant,
                 )  # fmt: skip
                 h = hull(cand)
                 if h[:, 0].min() < 0.02 or h[:, 1].min() < 0.02:
@@ -363,6 +386,8 @@ def sample_grasp_scene(
                 if any(_hull_distance(h, other) < OBJECT_GAP for other in hulls):
                     continue
                 if not _grasp_options(cand, g):
+                    continue
+                if want_view and not _graspable_from(cand, g, pose[2], elbow):
                     continue
                 objects.append(cand)
                 hulls.append(h)
@@ -391,7 +416,7 @@ def sample_view_pose(
         drawn = _random_view_pose(geometry, rng, scene.table.width, scene.table.depth)
         if drawn is None:
             continue
-        pose, q = drawn
+        pose, q, _ = drawn
         seen = len(visible_ids(scene, pose, camera))
         if best is None or seen > best[0]:
             best = (seen, q)

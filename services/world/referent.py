@@ -87,6 +87,22 @@ def _has_noun(text: str, noun: str) -> bool:
     return any(_has(text, f) for f in forms)
 
 
+_RELATION: Final = (" next to ", " near ", " beside ", " by ", " left of ", " right of ",
+                    " behind ", " in front of ", " close to ", " on top of ", " under ",
+                    " with the ", " from the ")  # fmt: skip
+
+
+def _first_mention(kind: ObjectKind, text: str) -> int:
+    """Where in ``text`` the kind is first named (a large number when it is not)."""
+    hits = []
+    for noun in (*kind.nouns, *kind.categories):
+        for form in {noun, f"{noun}s", f"{noun}es"}:
+            i = text.find(f" {form} ")
+            if i >= 0:
+                hits.append(i)
+    return min(hits, default=1 << 30)
+
+
 def _usage_hit(text: str, usage: str) -> bool:
     core = [w for w in re.findall(r"[a-z]+", usage.lower()) if w not in _USAGE_FILLER]
     return bool(core) and _has(text, " ".join(core))
@@ -163,6 +179,22 @@ def resolve_referent(
     else:
         cands = [o for o in pool if heads[o.id] == best]
         how = ("by category", "by use", "by name")[best - 1]
+        kinds = {o.kind for o in cands}
+        if len(kinds) > 1 and any(r in text for r in _RELATION):
+            # "the banana next to the blue marker": the first thing named is the referent, and
+            # only the words before the second one describe it
+            marks = sorted((_first_mention(KINDS[k], text), k) for k in kinds)
+            rel = min(i for r in _RELATION if (i := text.find(r)) >= 0)
+            if rel < marks[0][0]:  # "next to the marker, the banana": the last one named
+                cands = [o for o in cands if o.kind == marks[-1][1]]
+                text = text[text.find(" ", marks[-2][0] + 1) :]
+            else:
+                cands = [o for o in cands if o.kind == marks[0][1]]
+                found = (i for r in _RELATION if (i := text.find(r, marks[0][0])) >= 0)
+                text = text[: min(found, default=marks[1][0]) + 1]
+            how += ", the thing the relation is about"
+            colours = _colour_words(text)
+            strict = True
     every_shape = {sh for k in KINDS.values() for sh in k.shapes}
     shapes = {sh for sh in every_shape if _has(text, sh)}
     for words, fits in (
