@@ -1,66 +1,95 @@
-"""The wire contract: typed messages and their compact binary framing.
+"""The wire contract: the typed messages every service exchanges.
 
 Every message carries a type name and a schema version (class attributes ``TYPE`` and
 ``VERSION``), the robot it concerns, a ``frame_id`` that is monotonic per producer, and
 ``stamp_ns`` (``time.time_ns()`` at capture, so latencies can be measured across processes on
-one clock domain). Payloads never use pickle: a consumer must be able to refuse what it does not
-understand, and nothing received from the network may execute code.
-
-Framing (all integers big-endian)::
-
-    offset 0   3 bytes  magic b"PSB"
-    offset 3   1 byte   framing version (1)
-    offset 4   4 bytes  header length H
-    offset 8   4 bytes  CRC-32 of everything after offset 12
-    offset 12  H bytes  UTF-8 JSON header {"type", "version", "fields", "arrays"}
-    then       blobs    one per entry of header["arrays"], in that order
-
-Scalar fields travel in the JSON header; every ndarray field is a blob declared with its dtype,
-shape and codec: ``raw`` (C-order bytes, little-endian) or ``png`` (lossless, via
-``cv2.imencode``; uint8 images only, RGB order on the wire as in memory). :func:`decode` refuses a
-payload whose framing, checksum, type or version is not the one expected, with a
-:class:`ContractError` that says what was received, what was expected, and what to do.
-
-Pure: numpy and the standard library; OpenCV is imported only when a PNG is encoded or decoded.
+one clock domain). The field checks, array specs and the :class:`Message` base live in
+:mod:`services.bus.contract`; the binary framing (``encode``, ``decode``, ``peek``, PNG blobs)
+in :mod:`services.bus.codec`. Both are re-exported here, so ``services.bus.messages`` stays the
+one import a service needs.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import itertools
-import json
-import math
-import struct
 import time
-import zlib
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
-from typing import Any, ClassVar, Final, Literal, TypeVar
+from dataclasses import field
+from typing import Any, ClassVar, Final
 
 import numpy as np
 
 from services.bus import keys
+from services.bus.codec import (
+    FRAMING_VERSION,
+    MAGIC,
+    PNG_COMPRESSION,
+    decode,
+    decode_png,
+    encode,
+    encode_png,
+    peek,
+)
+from services.bus.contract import (
+    _F8,
+    _U1,
+    GRIPPER_ACTIONS,
+    IMAGE_ENCODINGS,
+    MESSAGE_TYPES,
+    TASK_ACTIONS,
+    TASK_STATES,
+    TERMINAL_STATES,
+    ArraySpec,
+    ContractError,
+    FrameCounter,
+    GraspVerdict,
+    GripperAction,
+    ImageEncoding,
+    M,
+    Message,
+    TaskAction,
+    TaskState,
+    _bool,
+    _choice,
+    _ident,
+    _int,
+    _json_mapping,
+    _message,
+    _named_points,
+    _point,
+    _real,
+    _str,
+    _str_tuple,
+)
 
 __all__ = [
     "FRAMING_VERSION",
     "GRIPPER_ACTIONS",
+    "IMAGE_ENCODINGS",
     "MAGIC",
     "MESSAGE_TYPES",
+    "PNG_COMPRESSION",
     "TASK_ACTIONS",
     "TASK_STATES",
     "TERMINAL_STATES",
+    "ArraySpec",
     "CameraFrame",
     "Constraints",
     "ContractError",
     "FrameCounter",
+    "GraspVerdict",
+    "GripperAction",
+    "ImageEncoding",
     "JointCommand",
     "JointState",
+    "M",
     "MaskFrame",
     "Message",
     "SegmentReply",
     "SegmentRequest",
     "ServiceInfo",
+    "TaskAction",
     "TaskSpec",
+    "TaskState",
     "TaskStatus",
     "decode",
     "decode_png",
@@ -68,331 +97,6 @@ __all__ = [
     "encode_png",
     "peek",
 ]
-
-MAGIC: Final = b"PSB"
-FRAMING_VERSION: Final = 1
-_PREFIX: Final = struct.Struct(">3sBII")
-PNG_COMPRESSION: Final = 1
-"""zlib level for PNG blobs, with the RLE strategy: measured on 224x224 images, that is faster
-than OpenCV's default (level 1, default strategy) and 20 % smaller on rendered scenes, and as
-small on probability maps; higher levels cost several times more for a few percent."""
-
-ImageEncoding = Literal["raw", "png"]
-IMAGE_ENCODINGS: Final = ("raw", "png")
-GripperAction = Literal["none", "open", "close", "lower", "raise"]
-
-GraspVerdict = Literal["succeeded", "failed"]
-"""A robot's own judgement of a grasp (only a robot that knows the target can give one)."""
-GRIPPER_ACTIONS: Final = ("none", "open", "close", "lower", "raise")
-TaskAction = Literal["start", "cancel"]
-TASK_ACTIONS: Final = ("start", "cancel")
-TaskState = Literal["queued", "probing", "servoing", "grasping", "succeeded", "failed", "cancelled"]
-TASK_STATES: Final = (
-    "queued",
-    "probing",
-    "servoing",
-    "grasping",
-    "succeeded",
-    "failed",
-    "cancelled",
-)
-TERMINAL_STATES: Final = frozenset({"succeeded", "failed", "cancelled"})
-
-
-class ContractError(ValueError):
-    """A message that breaks the wire contract: built wrong, or received in a form we refuse."""
-
-
-# ------------------------------------------------------------------------------------ checks
-
-
-def _int(value: Any, name: str, *, minimum: int | None = 0, optional: bool = False) -> int | None:
-    if value is None and optional:
-        return None
-    if isinstance(value, bool) or not isinstance(value, int | np.integer):
-        raise ContractError(f"{name} must be an integer, got {type(value).__name__} {value!r}")
-    out = int(value)
-    if minimum is not None and out < minimum:
-        raise ContractError(f"{name} must be >= {minimum}, got {out}")
-    return out
-
-
-def _real(value: Any, name: str, *, optional: bool = False) -> float | None:
-    if value is None and optional:
-        return None
-    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
-        raise ContractError(f"{name} must be a number, got {type(value).__name__} {value!r}")
-    out = float(value)
-    if not math.isfinite(out):
-        raise ContractError(f"{name} must be finite, got {out} (send None for 'unknown')")
-    return out
-
-
-def _str(value: Any, name: str, *, optional: bool = False) -> str | None:
-    if value is None and optional:
-        return None
-    if not isinstance(value, str):
-        raise ContractError(f"{name} must be a string, got {type(value).__name__} {value!r}")
-    return value
-
-
-def _bool(value: Any, name: str) -> bool:
-    if not isinstance(value, bool | np.bool_):
-        raise ContractError(f"{name} must be true or false, got {type(value).__name__} {value!r}")
-    return bool(value)
-
-
-def _choice(value: Any, name: str, choices: Sequence[str]) -> str:
-    if value not in choices:
-        raise ContractError(f"{name} must be one of {', '.join(choices)}; got {value!r}")
-    return str(value)
-
-
-def _ident(value: Any, what: str, *, optional: bool = False) -> str | None:
-    if value is None and optional:
-        return None
-    try:
-        return keys.validate_id(value, what)
-    except ValueError as exc:
-        raise ContractError(str(exc)) from None
-
-
-def _str_tuple(value: Any, name: str) -> tuple[str, ...]:
-    if isinstance(value, str) or not isinstance(value, Sequence):
-        raise ContractError(f"{name} must be a list of strings, got {value!r}")
-    return tuple(str(_str(v, f"{name}[{i}]")) for i, v in enumerate(value))
-
-
-def _point(value: Any, name: str) -> tuple[float, ...]:
-    arr = np.asarray(value, dtype=np.float64) if _is_numeric(value) else None
-    if arr is None or arr.ndim != 1 or not np.isfinite(arr).all():
-        raise ContractError(f"{name} must be a finite 1-D list of numbers, got {value!r}")
-    return tuple(float(v) for v in arr)
-
-
-def _is_numeric(value: Any) -> bool:
-    try:
-        return np.asarray(value).dtype.kind in "biuf"
-    except (TypeError, ValueError):
-        return False
-
-
-def _named_points(value: Any, name: str) -> dict[str, tuple[float, ...]]:
-    if not isinstance(value, Mapping):
-        raise ContractError(f"{name} must map names to coordinates, got {value!r}")
-    return {str(_str(k, f"{name} key")): _point(v, f"{name}[{k!r}]") for k, v in value.items()}
-
-
-def _json_mapping(value: Any, name: str) -> dict[str, Any]:
-    if not isinstance(value, Mapping):
-        raise ContractError(f"{name} must be a mapping of JSON values, got {value!r}")
-    try:
-        # Through JSON once, so the sender holds exactly what the receiver will decode.
-        return json.loads(json.dumps(dict(value), default=_json_default, allow_nan=False))
-    except (TypeError, ValueError) as exc:
-        raise ContractError(f"{name} must contain only JSON values: {exc}") from None
-
-
-def _json_default(obj: Any) -> Any:
-    if isinstance(obj, np.ndarray | np.generic):
-        return obj.tolist()
-    if isinstance(obj, tuple | set | frozenset):
-        return list(obj)
-    raise TypeError(f"{type(obj).__name__} is not JSON serializable")
-
-
-# ------------------------------------------------------------------------------------ arrays
-
-
-@dataclass(frozen=True)
-class ArraySpec:
-    """How one ndarray field travels: its dtype, allowed ranks, and whether it is an image."""
-
-    dtype: np.dtype
-    ndims: tuple[int, ...] = (1,)
-    optional: bool = False
-    image: bool = False
-    """A uint8 image (HxW, or HxWx3 when 3 is in ndims): non-empty, PNG allowed."""
-    width: int | None = None
-    """Required size of the last axis (e.g. 2 for [step, |e|] rows)."""
-
-
-_F8: Final = np.dtype("<f8")
-_U1: Final = np.dtype("|u1")
-
-
-def _check_array(cls_name: str, name: str, spec: ArraySpec, value: Any) -> np.ndarray | None:
-    label = f"{cls_name}.{name}"
-    if value is None:
-        if spec.optional:
-            return None
-        raise ContractError(f"{label} is required (an array), got None")
-    if spec.dtype == _U1:
-        arr = np.asarray(value)
-        if arr.dtype != np.uint8:
-            raise ContractError(
-                f"{label} must be uint8 (0..255), got {arr.dtype}: convert explicitly, e.g. "
-                "(img * 255).round().astype(np.uint8) for a [0, 1] float map"
-            )
-    else:
-        if not _is_numeric(value):
-            raise ContractError(f"{label} must be numeric, got {value!r}")
-        arr = np.asarray(value, dtype=spec.dtype)
-        if spec.width is not None and arr.size == 0:
-            arr = arr.reshape(0, spec.width)
-    if arr.ndim not in spec.ndims:
-        want = " or ".join(f"{n}-D" for n in spec.ndims)
-        raise ContractError(f"{label} must be {want}, got shape {arr.shape}")
-    if spec.width is not None and arr.shape[-1] != spec.width:
-        raise ContractError(f"{label} rows must have {spec.width} values, got shape {arr.shape}")
-    if spec.image:
-        if arr.size == 0:
-            raise ContractError(f"{label} is an empty image {arr.shape}: send at least 1x1 pixel")
-        if arr.ndim == 3 and arr.shape[2] != 3:
-            raise ContractError(f"{label} must be HxW or HxWx3 (RGB), got shape {arr.shape}")
-    return np.ascontiguousarray(arr, dtype=spec.dtype)
-
-
-def _cv2() -> Any:
-    try:
-        import cv2
-    except ImportError as exc:  # pragma: no cover - depends on the environment
-        raise ImportError(
-            "PNG blobs need OpenCV: pip install opencv-python-headless (or send raw encoding)"
-        ) from exc
-    return cv2
-
-
-def encode_png(image: np.ndarray) -> bytes:
-    """Lossless PNG of a uint8 HxW or HxWx3 (RGB) image; what the gateway can serve as is."""
-    img = _check_array("encode_png", "image", ArraySpec(_U1, (2, 3), image=True), image)
-    assert img is not None
-    cv2 = _cv2()
-    bgr = img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
-    params = [
-        cv2.IMWRITE_PNG_COMPRESSION,
-        PNG_COMPRESSION,
-        cv2.IMWRITE_PNG_STRATEGY,
-        cv2.IMWRITE_PNG_STRATEGY_RLE,
-    ]
-    ok, buf = cv2.imencode(".png", bgr, params)
-    if not ok:  # pragma: no cover - OpenCV does not fail on valid uint8 images
-        raise ContractError(f"OpenCV could not PNG-encode an image of shape {img.shape}")
-    return buf.tobytes()
-
-
-def decode_png(data: bytes | bytearray | memoryview) -> np.ndarray:
-    """PNG bytes -> uint8 HxW (gray) or HxWx3 (RGB); ``ContractError`` if they are not a PNG."""
-    cv2 = _cv2()
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise ContractError(f"{len(data)} bytes are not a decodable PNG image")
-    if img.dtype != np.uint8:
-        raise ContractError(f"PNG holds {img.dtype} pixels; only 8-bit images are accepted")
-    if img.ndim == 3 and img.shape[2] == 4:
-        img = cv2.cvtColor(img, cv2.COLOR_BGRA2RGB)
-    elif img.ndim == 3:
-        img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-    return img
-
-
-# ------------------------------------------------------------------------------------ messages
-
-MESSAGE_TYPES: dict[str, type[Message]] = {}
-"""``TYPE`` -> message class, for every message this build speaks."""
-
-M = TypeVar("M", bound="Message")
-
-_message = dataclass(frozen=True, kw_only=True, eq=False, repr=False)
-"""Messages are immutable, compare arrays by value (``__eq__`` below) and print arrays short."""
-
-
-@_message
-class Message:
-    """Fields every message carries. Subclasses declare ``TYPE``, ``VERSION`` and ``ARRAYS``."""
-
-    TYPE: ClassVar[str] = ""
-    VERSION: ClassVar[int] = 1
-    ARRAYS: ClassVar[Mapping[str, ArraySpec]] = {}
-    ROBOT_REQUIRED: ClassVar[bool] = True
-
-    robot: str
-    """The robot this message concerns (a valid key id; ``""`` only where ``ROBOT_REQUIRED``
-    is False)."""
-    frame_id: int
-    """Monotonic per producer (see :class:`FrameCounter`); restarts at the producer's start."""
-    stamp_ns: int = field(default_factory=time.time_ns)
-    """``time.time_ns()`` when the content was captured (not when it was sent)."""
-
-    def __init_subclass__(cls, **kwargs: Any) -> None:
-        super().__init_subclass__(**kwargs)
-        if cls.TYPE:
-            if cls.TYPE in MESSAGE_TYPES:
-                raise TypeError(f"message type {cls.TYPE!r} is defined twice")
-            MESSAGE_TYPES[cls.TYPE] = cls
-
-    def __post_init__(self) -> None:
-        name = type(self).__name__
-        if self.ROBOT_REQUIRED or self.robot != "":
-            self._set("robot", _ident(self.robot, f"{name}.robot id"))
-        self._set("frame_id", _int(self.frame_id, f"{name}.frame_id"))
-        self._set("stamp_ns", _int(self.stamp_ns, f"{name}.stamp_ns"))
-        for key, spec in self.ARRAYS.items():
-            self._set(key, _check_array(name, key, spec, getattr(self, key)))
-        self._validate()
-
-    def _validate(self) -> None:
-        """Per-type checks and normalisation (lists -> tuples, numbers -> floats)."""
-
-    def _set(self, name: str, value: Any) -> None:
-        object.__setattr__(self, name, value)
-
-    @property
-    def schema(self) -> str:
-        """``"<type> v<version>"``, as error messages spell it."""
-        return f"{self.TYPE} v{self.VERSION}"
-
-    @property
-    def key(self) -> str:
-        """The robot key this message belongs on (robot-scoped types only)."""
-        if self.TYPE not in keys.TOPICS:
-            raise ContractError(
-                f"{type(self).__name__} has no per-robot key; send it on an explicit key"
-            )
-        return keys.robot_key(self.robot, self.TYPE)
-
-    def replace(self: M, **changes: Any) -> M:
-        """A copy with some fields changed (validated again)."""
-        return dataclasses.replace(self, **changes)
-
-    def __eq__(self, other: object) -> bool:
-        if type(other) is not type(self):
-            return NotImplemented
-        for f in dataclasses.fields(self):
-            a, b = getattr(self, f.name), getattr(other, f.name)
-            if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
-                if not (
-                    isinstance(a, np.ndarray)
-                    and isinstance(b, np.ndarray)
-                    and a.dtype == b.dtype
-                    and np.array_equal(a, b, equal_nan=a.dtype.kind == "f")
-                ):
-                    return False
-            elif a != b:
-                return False
-        return True
-
-    __hash__ = None  # type: ignore[assignment]
-
-    def __repr__(self) -> str:
-        parts = []
-        for f in dataclasses.fields(self):
-            v = getattr(self, f.name)
-            if isinstance(v, np.ndarray) and v.size > 8:
-                parts.append(f"{f.name}=<{v.dtype} {'x'.join(map(str, v.shape))}>")
-            else:
-                parts.append(f"{f.name}={v!r}")
-        return f"{type(self).__name__}({', '.join(parts)})"
 
 
 def _image_encoding(msg: Message, name: str = "encoding") -> None:
@@ -739,207 +443,6 @@ class SegmentReply(Message):
         self._set("segmenter", _ident(self.segmenter, "segmenter instance id"))
         self._set("latency_ms", _real(self.latency_ms, "SegmentReply.latency_ms"))
         _image_encoding(self)
-
-
-# ------------------------------------------------------------------------------------ framing
-
-
-class FrameCounter:
-    """Monotonic frame ids for one producer; thread-safe (``itertools.count`` under the GIL)."""
-
-    def __init__(self, start: int = 0) -> None:
-        self._count = itertools.count(_int(start, "FrameCounter start"))
-
-    def __call__(self) -> int:
-        return next(self._count)
-
-
-def encode(msg: Message) -> bytes:
-    """Serialise a message to its framed bytes."""
-    cls = type(msg)
-    if not isinstance(msg, Message) or MESSAGE_TYPES.get(cls.TYPE) is not cls:
-        raise ContractError(f"cannot encode {type(msg).__name__}: not a registered bus message")
-    codec = getattr(msg, "encoding", "raw")
-    fields: dict[str, Any] = {}
-    for f in dataclasses.fields(msg):
-        if f.name not in cls.ARRAYS:
-            fields[f.name] = getattr(msg, f.name)
-    arrays: list[dict[str, Any]] = []
-    blobs: list[bytes | memoryview] = []
-    for name, spec in cls.ARRAYS.items():
-        arr = getattr(msg, name)
-        if arr is None:
-            continue
-        use_png = spec.image and codec == "png"
-        blob = encode_png(arr) if use_png else memoryview(arr.reshape(-1).view(np.uint8))
-        arrays.append(
-            {
-                "name": name,
-                "codec": "png" if use_png else "raw",
-                "dtype": arr.dtype.str,
-                "shape": list(arr.shape),
-                "nbytes": len(blob),
-            }
-        )
-        blobs.append(blob)
-    try:
-        header = json.dumps(
-            {"type": cls.TYPE, "version": cls.VERSION, "fields": fields, "arrays": arrays},
-            separators=(",", ":"),
-            allow_nan=False,
-            default=_json_default,
-        ).encode()
-    except (TypeError, ValueError) as exc:
-        raise ContractError(f"cannot encode {msg.schema}: a field is not JSON: {exc}") from None
-    crc = zlib.crc32(header)
-    for blob in blobs:
-        crc = zlib.crc32(blob, crc)
-    return b"".join([_PREFIX.pack(MAGIC, FRAMING_VERSION, len(header), crc), header, *blobs])
-
-
-def _as_buffer(payload: Any) -> bytes | bytearray | memoryview:
-    if isinstance(payload, bytes | bytearray | memoryview):
-        return payload
-    to_bytes = getattr(payload, "to_bytes", None)  # zenoh.ZBytes, without importing zenoh
-    if callable(to_bytes):
-        return to_bytes()
-    raise ContractError(f"cannot decode a {type(payload).__name__}; pass bytes or zenoh.ZBytes")
-
-
-def _read_header(buf: bytes | bytearray | memoryview) -> tuple[dict[str, Any], int]:
-    n = len(buf)
-    if n < _PREFIX.size:
-        raise ContractError(
-            f"payload is {n} bytes, shorter than the {_PREFIX.size}-byte frame prefix: truncated, "
-            "or not a promptservo bus message"
-        )
-    magic, framing, hlen, crc = _PREFIX.unpack_from(buf)
-    if magic != MAGIC:
-        raise ContractError(
-            f"payload starts with {bytes(buf[:4])!r}, not the promptservo magic {MAGIC!r}: "
-            "something that does not speak the promptservo bus contract publishes on this key"
-        )
-    if framing != FRAMING_VERSION:
-        raise ContractError(
-            f"payload uses framing v{framing}, this build reads framing v{FRAMING_VERSION}: "
-            "upgrade the producer or the consumer so both use the same promptservo version"
-        )
-    if _PREFIX.size + hlen > n:
-        raise ContractError(
-            f"payload is truncated: header claims {hlen} bytes but only {n - _PREFIX.size} follow"
-        )
-    if zlib.crc32(memoryview(buf)[_PREFIX.size :]) != crc:
-        raise ContractError(f"payload is corrupted: CRC-32 mismatch over its {n} bytes")
-    try:
-        header = json.loads(bytes(buf[_PREFIX.size : _PREFIX.size + hlen]))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ContractError(f"payload header is not valid JSON: {exc}") from None
-    if not isinstance(header, dict) or not {"type", "version", "fields", "arrays"} <= set(header):
-        raise ContractError("payload header lacks type/version/fields/arrays")
-    return header, _PREFIX.size + hlen
-
-
-def peek(payload: Any) -> tuple[str, int]:
-    """``(type, version)`` of a framed payload, without decoding its fields."""
-    header, _ = _read_header(_as_buffer(payload))
-    return str(header["type"]), int(header["version"])
-
-
-def _speaks(cls: type[Message]) -> str:
-    return f"{cls.TYPE} v{cls.VERSION} ({cls.__name__})"
-
-
-def decode(payload: Any, expected_type: type[M] | None = None) -> M:
-    """Parse framed bytes (or a ``zenoh.ZBytes``) into a message; refuse anything off-contract.
-
-    With ``expected_type``, a message of another type is refused too: a consumer subscribed to
-    camera keys must not act on a mask that was published there by mistake.
-    """
-    buf = _as_buffer(payload)
-    header, offset = _read_header(buf)
-    kind, version = header["type"], header["version"]
-    cls = MESSAGE_TYPES.get(kind) if isinstance(kind, str) else None
-    if expected_type is not None and cls is not expected_type:
-        raise ContractError(
-            f"expected {_speaks(expected_type)} but received {kind} v{version}: check that the "
-            f"producer publishes {expected_type.__name__} on this key (and nothing else does)"
-        )
-    if cls is None:
-        raise ContractError(
-            f"received unknown message type {kind!r} v{version}; this build speaks "
-            f"{', '.join(sorted(MESSAGE_TYPES))}: upgrade the consumer, or fix the producer"
-        )
-    if version != cls.VERSION:
-        newer = "producer" if isinstance(version, int) and version > cls.VERSION else "consumer"
-        raise ContractError(
-            f"received {kind} v{version} but this consumer speaks {kind} v{cls.VERSION}; the "
-            f"{newer} is newer: upgrade the producer or consumer so both speak the same {kind} "
-            "version"
-        )
-    values: dict[str, Any] = dict(header["fields"]) if isinstance(header["fields"], dict) else {}
-    arrays = header["arrays"] if isinstance(header["arrays"], list) else []
-    for entry in arrays:
-        name, arr, offset = _read_array(cls, entry, buf, offset)
-        values[name] = arr
-    if offset != len(buf):
-        raise ContractError(f"payload has {len(buf) - offset} unexpected bytes after its arrays")
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(values) - names)
-    if unknown:
-        raise ContractError(
-            f"{kind} v{version} payload has fields {unknown} that {_speaks(cls)} does not define: "
-            "producer and consumer disagree on the schema without a version bump"
-        )
-    missing = [
-        f.name
-        for f in dataclasses.fields(cls)
-        if f.name not in values
-        and f.default is dataclasses.MISSING
-        and f.default_factory is dataclasses.MISSING
-    ]
-    if missing:
-        raise ContractError(f"{kind} v{version} payload lacks required fields {missing}")
-    try:
-        return cls(**values)  # type: ignore[return-value]
-    except ContractError as exc:
-        raise ContractError(f"received {kind} v{version} with invalid content: {exc}") from None
-    except (TypeError, ValueError) as exc:
-        raise ContractError(f"received {kind} v{version} that does not fit: {exc}") from None
-
-
-def _read_array(
-    cls: type[Message], entry: Any, buf: bytes | bytearray | memoryview, offset: int
-) -> tuple[str, np.ndarray, int]:
-    try:
-        name, codec, dtype = str(entry["name"]), str(entry["codec"]), np.dtype(entry["dtype"])
-        shape = tuple(int(s) for s in entry["shape"])
-        nbytes = int(entry["nbytes"])
-    except (KeyError, TypeError, ValueError) as exc:
-        raise ContractError(f"malformed array entry {entry!r} in {cls.TYPE}: {exc}") from None
-    spec = cls.ARRAYS.get(name)
-    if spec is None:
-        raise ContractError(f"{cls.TYPE} v{cls.VERSION} has no array field {name!r}")
-    if dtype != spec.dtype:
-        raise ContractError(f"{cls.TYPE}.{name} arrived as {dtype.str}, expected {spec.dtype.str}")
-    if nbytes < 0 or offset + nbytes > len(buf) or any(s < 0 for s in shape):
-        raise ContractError(f"{cls.TYPE}.{name} declares {nbytes} bytes beyond the payload end")
-    blob = memoryview(buf)[offset : offset + nbytes]
-    if codec == "raw":
-        if math.prod(shape) * dtype.itemsize != nbytes:
-            raise ContractError(
-                f"{cls.TYPE}.{name}: shape {list(shape)} of {dtype.str} needs "
-                f"{math.prod(shape) * dtype.itemsize} bytes, the blob has {nbytes}"
-            )
-        arr = np.frombuffer(blob, dtype=dtype).reshape(shape).copy()
-    elif codec == "png" and spec.image:
-        arr = decode_png(blob)
-        if arr.shape != shape:
-            raise ContractError(
-                f"{cls.TYPE}.{name}: PNG decodes to {arr.shape}, header declares {shape}"
-            )
-    else:
-        raise ContractError(f"{cls.TYPE}.{name} uses codec {codec!r}; expected raw or png")
-    return name, arr, offset + nbytes
 
 
 _EXPECTED_TYPES: Final = set(keys.TOPICS) | {"service_info", "segment_request", "segment_reply"}

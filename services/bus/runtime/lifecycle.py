@@ -1,0 +1,142 @@
+"""What every runtime object shares: closing at exit, shutdown on signals, an in-process router."""
+
+from __future__ import annotations
+
+import atexit
+import contextlib
+import logging
+import signal
+import threading
+import weakref
+from collections.abc import Callable, Iterable, Sequence
+from types import FrameType
+from typing import Any
+
+import zenoh
+
+from services.bus.session import BusSettings, open_session
+
+__all__ = ["ShutdownFlag", "install_signal_handlers", "open_router", "run_router"]
+
+log = logging.getLogger("promptservo.bus")
+
+_OPEN: weakref.WeakSet[Any] = weakref.WeakSet()
+"""Subscribers, watchers and responders not closed yet."""
+
+
+@atexit.register
+def _close_open_channels() -> None:
+    """Close what the program left open, while the interpreter is still whole.
+
+    With eclipse-zenoh 1.10, a process that exits while a daemon thread is blocked in a Zenoh
+    ``recv()`` aborts ("FATAL: exception not rethrown", status 134): the thread wakes during
+    interpreter finalisation, cannot retake the GIL, and is unwound through Rust frames.
+    Closing first wakes those threads with an ordinary ``ZError`` and they end cleanly.
+    """
+    for obj in list(_OPEN):
+        with contextlib.suppress(Exception):
+            obj.close()
+
+
+def _join(threads: Iterable[threading.Thread], timeout: float = 2.0) -> None:
+    me = threading.current_thread()
+    for t in threads:
+        if t is not me:
+            t.join(timeout)
+
+
+# ------------------------------------------------------------------------------------ shutdown
+
+
+class ShutdownFlag:
+    """Set once on SIGTERM/SIGINT; service loops poll ``is_set()`` or ``wait()`` on it."""
+
+    def __init__(self) -> None:
+        self._event = threading.Event()
+        self.signal: str | None = None
+
+    def set(self, reason: str | None = None) -> None:
+        if reason and self.signal is None:
+            self.signal = reason
+        self._event.set()
+
+    def is_set(self) -> bool:
+        return self._event.is_set()
+
+    def wait(self, timeout: float | None = None) -> bool:
+        return self._event.wait(timeout)
+
+    def __bool__(self) -> bool:
+        return self.is_set()
+
+
+def install_signal_handlers(
+    flag: ShutdownFlag | None = None,
+    signals: Sequence[signal.Signals] = (signal.SIGTERM, signal.SIGINT),
+) -> ShutdownFlag:
+    """Make SIGTERM/SIGINT set ``flag`` (a second one raises ``KeyboardInterrupt`` to force
+    exit, for a shutdown that hangs). Call from the main thread, as Python requires."""
+    flag = flag if flag is not None else ShutdownFlag()
+    if threading.current_thread() is not threading.main_thread():
+        raise RuntimeError("install_signal_handlers must be called from the main thread")
+
+    def handle(signum: int, frame: FrameType | None) -> None:
+        if flag.is_set():
+            raise KeyboardInterrupt
+        flag.set(signal.Signals(signum).name)
+
+    for sig in signals:
+        signal.signal(sig, handle)
+    return flag
+
+
+# ------------------------------------------------------------------------------------ router
+
+
+def open_router(
+    listen: Sequence[str],
+    *,
+    connect: Sequence[str] = (),
+    config_file: str | None = None,
+    multicast: bool = False,
+) -> zenoh.Session:
+    """A Zenoh router inside this process (a Python process can route for the others)."""
+    settings = BusSettings(
+        mode="router",
+        listen=tuple(listen),
+        connect=tuple(connect),
+        config_file=config_file,
+        multicast=multicast,
+    )
+    return open_session(settings)
+
+
+def run_router(
+    listen: Sequence[str],
+    *,
+    connect: Sequence[str] = (),
+    config_file: str | None = None,
+    multicast: bool = False,
+    stop: ShutdownFlag | threading.Event | None = None,
+    announce: Callable[[str], object] | None = None,
+) -> int:
+    """Route until ``stop`` is set (default: until SIGTERM/SIGINT); returns an exit status."""
+    if stop is None:
+        stop = install_signal_handlers()
+    if announce is None:
+
+        def announce(line: str) -> None:
+            print(line, flush=True)  # flushed: a supervisor or `docker logs` reads it live
+
+    router = open_router(listen, connect=connect, config_file=config_file, multicast=multicast)
+    try:
+        where = ", ".join(listen) if listen else "zenoh's default (tcp/[::]:7447)"
+        announce(f"promptservo router {router.zid()} listening on {where}")
+        if connect:
+            announce(f"promptservo router connecting to {', '.join(connect)}")
+        while not stop.wait(0.5):
+            pass
+        announce("promptservo router: shutting down")
+    finally:
+        router.close()
+    return 0
