@@ -440,9 +440,10 @@ def test_building_an_off_contract_message_fails_clearly(
         build()
 
 
-def test_nan_inside_arrays_survives_the_round_trip() -> None:
-    msg = JointState(robot="a", frame_id=0, q=[np.nan, 1.0, np.inf])
-    assert decode(encode(msg)) == msg
+def test_nan_inside_joint_arrays_is_refused() -> None:
+    # D1: a non-finite joint state would be acted on; it is refused when built (and decoded).
+    with pytest.raises(ContractError, match="finite"):
+        JointState(robot="a", frame_id=0, q=[np.nan, 1.0, np.inf])
 
 
 def test_frame_counter_is_monotonic_across_threads() -> None:

@@ -181,6 +181,9 @@ class ArraySpec:
     """A uint8 image (HxW, or HxWx3 when 3 is in ndims): non-empty, PNG allowed."""
     width: int | None = None
     """Required size of the last axis (e.g. 2 for [step, |e|] rows)."""
+    finite: bool = False
+    """Every value must be finite: NaN or infinity here would be acted on (a joint target, a
+    servo error), so it is refused at construction and on decode."""
 
 
 _F8: Final = np.dtype("<f8")
@@ -211,6 +214,9 @@ def _check_array(cls_name: str, name: str, spec: ArraySpec, value: Any) -> np.nd
         raise ContractError(f"{label} must be {want}, got shape {arr.shape}")
     if spec.width is not None and arr.shape[-1] != spec.width:
         raise ContractError(f"{label} rows must have {spec.width} values, got shape {arr.shape}")
+    if spec.finite and arr.size and not np.isfinite(arr).all():
+        bad = int(np.count_nonzero(~np.isfinite(arr)))
+        raise ContractError(f"{label} must be finite, got {bad} NaN or infinite value(s)")
     if spec.image:
         if arr.size == 0:
             raise ContractError(f"{label} is an empty image {arr.shape}: send at least 1x1 pixel")

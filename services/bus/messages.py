@@ -144,9 +144,9 @@ class JointState(Message):
     TYPE: ClassVar[str] = "joints"
     VERSION: ClassVar[int] = 2
     ARRAYS: ClassVar[Mapping[str, ArraySpec]] = {
-        "q": ArraySpec(_F8),
-        "dq": ArraySpec(_F8, optional=True),
-        "ee_pose": ArraySpec(_F8, optional=True),
+        "q": ArraySpec(_F8, finite=True),
+        "dq": ArraySpec(_F8, optional=True, finite=True),
+        "ee_pose": ArraySpec(_F8, optional=True, finite=True),
     }
 
     q: np.ndarray
@@ -190,7 +190,7 @@ class JointCommand(Message):
 
     TYPE: ClassVar[str] = "command"
     VERSION: ClassVar[int] = 1
-    ARRAYS: ClassVar[Mapping[str, ArraySpec]] = {"q_target": ArraySpec(_F8)}
+    ARRAYS: ClassVar[Mapping[str, ArraySpec]] = {"q_target": ArraySpec(_F8, finite=True)}
 
     q_target: np.ndarray
     gripper: GripperAction = "none"
@@ -248,8 +248,8 @@ class Constraints(Message):
     TYPE: ClassVar[str] = "constraints"
     VERSION: ClassVar[int] = 1
     ARRAYS: ClassVar[Mapping[str, ArraySpec]] = {
-        "error": ArraySpec(_F8),
-        "raw": ArraySpec(_F8, optional=True),
+        "error": ArraySpec(_F8, finite=True),
+        "raw": ArraySpec(_F8, optional=True, finite=True),
     }
 
     source_frame_id: int
@@ -340,8 +340,8 @@ class TaskStatus(Message):
     TYPE: ClassVar[str] = "status"
     VERSION: ClassVar[int] = 1
     ARRAYS: ClassVar[Mapping[str, ArraySpec]] = {
-        "history": ArraySpec(_F8, (2,), width=2),
-        "error": ArraySpec(_F8, optional=True),
+        "history": ArraySpec(_F8, (2,), width=2, finite=True),
+        "error": ArraySpec(_F8, optional=True, finite=True),
     }
 
     task_id: str
