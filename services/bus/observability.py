@@ -30,7 +30,8 @@ import os
 import socket
 import sys
 import threading
-from collections.abc import Iterable, Mapping, Sequence
+import time
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from typing import IO, Final
@@ -57,6 +58,7 @@ __all__ = [
     "LOG_FORMATS",
     "METRIC_PREFIX",
     "JsonFormatter",
+    "MessageFailures",
     "MetricsServer",
     "ObservabilityConfigError",
     "ObservabilitySettings",
@@ -201,6 +203,7 @@ class ServiceMetrics:
         self.service = service
         self.instance = instance
         self.registry = CollectorRegistry(auto_describe=True)
+        self._failures: MessageFailures | None = None
         ProcessCollector(registry=self.registry)
         PlatformCollector(registry=self.registry)
         Info("promptservo_service", "the service this process runs", registry=self.registry).info(
@@ -240,6 +243,87 @@ class ServiceMetrics:
         content type."""
         encoder, content_type = choose_encoder(accept or "")
         return encoder(self.registry), content_type
+
+    @property
+    def failures(self) -> MessageFailures:
+        """This service's :class:`MessageFailures` (made on first use, so services that never
+        handle bus messages expose no such counter)."""
+        if self._failures is None:
+            self._failures = MessageFailures(self)
+        return self._failures
+
+
+def topic_of(key: str) -> str:
+    """The label a key is counted under: the topic of a robot key (``promptservo/robots/<r>/
+    mask`` -> ``mask``), so the label set stays small however many robots there are."""
+    parts = str(key).split("/")
+    if len(parts) == 4 and parts[:2] == ["promptservo", "robots"]:
+        return parts[3]
+    return "/".join(parts[:2]) if len(parts) > 1 else str(key)
+
+
+class MessageFailures:
+    """Messages a service could not use, counted and logged, so one bad message costs only itself.
+
+    ``promptservo_message_failures_total{topic, stage}``: ``stage="decode"`` for a message
+    refused by the contract (see ``ChannelSubscriber.on_reject``), ``stage="handle"`` for one
+    whose handling raised (:meth:`guard`), ``stage="refused"`` for a valid message the service
+    will not act on (:meth:`refused`). Logs are rate-limited per topic and stage to one line
+    per second plus a count, so a flood of bad messages cannot flood the log.
+    """
+
+    LOG_EVERY_S: Final = 1.0
+
+    def __init__(self, metrics: ServiceMetrics) -> None:
+        self.counter = metrics.counter(
+            "promptservo_message_failures_total",
+            "bus messages refused on decode or whose handling raised (logged and skipped)",
+            ["topic", "stage"],
+        )
+        self._lock = threading.Lock()
+        self._logged: dict[tuple[str, str], tuple[float, int]] = {}
+
+    def _log(self, topic: str, stage: str, text: str, exc: BaseException | None) -> None:
+        now = time.monotonic()
+        with self._lock:
+            last, missed = self._logged.get((topic, stage), (-1e9, 0))
+            if now - last < self.LOG_EVERY_S:
+                self._logged[(topic, stage)] = (last, missed + 1)
+                return
+            self._logged[(topic, stage)] = (now, 0)
+        more = f" ({missed} more since the last report)" if missed else ""
+        log.warning("%s%s", text, more, exc_info=exc if stage == "handle" else None)
+
+    def rejected(self, key: str, exc: BaseException) -> None:
+        """A message on ``key`` that did not decode (a ``ChannelSubscriber.on_reject`` hook)."""
+        topic = topic_of(key)
+        self.counter.labels(topic, "decode").inc()
+        self._log(topic, "decode", f"refused a message on {key}: {exc}", exc)
+
+    def refused(self, topic: str, reason: str) -> None:
+        """A well-formed message the service will not act on (e.g. a joint target out of range)."""
+        self.counter.labels(topic, "refused").inc()
+        self._log(topic, "refused", reason, None)
+
+    def failed(self, key: str, exc: BaseException) -> None:
+        """Handling a message from ``key`` raised (a ``ChannelSubscriber.on_error`` hook; the
+        subscriber has logged it already)."""
+        self.counter.labels(topic_of(key), "handle").inc()
+
+    def watch(self, *subscribers: object) -> None:
+        """Count what these subscribers refuse or fail on (sets ``on_reject`` and ``on_error``)."""
+        for sub in subscribers:
+            sub.on_reject = self.rejected  # type: ignore[attr-defined]
+            sub.on_error = self.failed  # type: ignore[attr-defined]
+
+    @contextlib.contextmanager
+    def guard(self, topic: str, what: str = "") -> Iterator[None]:
+        """Run the handling of one message; an exception is counted, logged, and swallowed."""
+        try:
+            yield
+        except Exception as exc:
+            self.counter.labels(topic, "handle").inc()
+            self._log(topic, "handle", f"handling {what or topic} failed: {exc!r}", exc)
 
 
 class _Server(ThreadingHTTPServer):

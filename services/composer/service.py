@@ -269,6 +269,8 @@ def run(args: argparse.Namespace, stop: ShutdownFlag | threading.Event) -> int:
     publishers: dict[str, MessagePublisher] = {}
     tasks = FifoSubscriber(session, keys.all_robots_key("task"), TaskSpec)
     masks = LatestSubscriber(session, keys.all_robots_key("mask"), MaskFrame, capacity=64)
+    failures = metrics.base.failures  # one bad message costs itself, never the loop
+    failures.watch(tasks, masks)
     info = serve_info(
         session,
         local_service_info(
@@ -284,7 +286,8 @@ def run(args: argparse.Namespace, stop: ShutdownFlag | threading.Event) -> int:
         exporter = start_metrics(metrics.base, obs)
         while not stop.is_set():
             while (spec := tasks.try_recv()) is not None:
-                state.on_task(spec)
+                with failures.guard("task", f"task {spec.task_id} of {spec.robot}"):
+                    state.on_task(spec)
             mask = masks.recv(timeout=0.05)
             if mask is None:
                 continue
@@ -305,12 +308,21 @@ def run(args: argparse.Namespace, stop: ShutdownFlag | threading.Event) -> int:
                     log.warning("cannot compose the mask of %s: %s", robot, exc,
                                 extra=log_ids(robot, m.task_id))  # fmt: skip
                     continue
+                except Exception as exc:  # anything else a mask provokes: count, log, go on
+                    failures.counter.labels("mask", "handle").inc()
+                    log.exception("composing the mask of %s failed: %r", robot, exc,
+                                  extra=log_ids(robot, m.task_id))  # fmt: skip
+                    continue
                 metrics.seconds.observe(time.perf_counter() - t0)
                 pub = publishers.get(robot)
                 if pub is None:
                     pub = publishers[robot] = declare_publisher(session, robot, "constraints")
-                msg = to_message(m, comp, counter())
-                pub.put(msg)
+                msg = None
+                with failures.guard("mask", f"constraints of {robot}"):
+                    msg = to_message(m, comp, counter())
+                    pub.put(msg)
+                if msg is None:
+                    continue
                 composed += 1
                 metrics.constraints_out.labels(robot).inc()
                 if not msg.found:

@@ -355,6 +355,8 @@ def run(args: argparse.Namespace, stop: ShutdownFlag | threading.Event) -> int:
     tasks = FifoSubscriber(session, keys.all_robots_key("task"), TaskSpec)
     statuses = FifoSubscriber(session, keys.all_robots_key("status"), TaskStatus)
     watcher = LivelinessWatcher(session, SERVICE)
+    failures = metrics.base.failures  # one bad message costs itself, never the loop
+    failures.watch(tasks, statuses)
     cameras: dict[str, LatestSubscriber[CameraFrame]] = {}
     pubs: dict[str, MessagePublisher] = {}
     # A newcomer learns the tasks already running from its peers' info (subscribed to tasks
@@ -395,9 +397,11 @@ def run(args: argparse.Namespace, stop: ShutdownFlag | threading.Event) -> int:
         exporter = start_metrics(metrics.base, obs)
         while not stop.is_set():
             while (spec := tasks.try_recv()) is not None:
-                table.on_task(spec)
+                with failures.guard("task", f"task {spec.task_id} of {spec.robot}"):
+                    table.on_task(spec)
             while (st := statuses.try_recv()) is not None:
-                table.on_status(st)
+                with failures.guard("status", f"status of {st.task_id} on {st.robot}"):
+                    table.on_status(st)
             now_owned = owned_robots(table.robots, watcher.instances, instance)
             if now_owned != owned:
                 log.info(
@@ -413,6 +417,7 @@ def run(args: argparse.Namespace, stop: ShutdownFlag | threading.Event) -> int:
             for robot in owned:
                 if robot not in cameras:
                     cameras[robot] = LatestSubscriber(session, keys.camera_key(robot), CameraFrame)
+                    failures.watch(cameras[robot])
                     if (act := table.get(robot)) is not None:
                         log.info("%s task %s: segmenting %r", robot, act.task_id, act.prompt,
                                  extra=log_ids(robot, act.task_id))  # fmt: skip
@@ -446,21 +451,22 @@ def run(args: argparse.Namespace, stop: ShutdownFlag | threading.Event) -> int:
                 pub = pubs.get(frame.robot)
                 if pub is None:
                     pub = pubs[frame.robot] = declare_publisher(session, frame.robot, "mask")
-                pub.put(
-                    MaskFrame(
-                        robot=frame.robot,
-                        frame_id=counter(),
-                        stamp_ns=done_ns,
-                        source_frame_id=frame.frame_id,
-                        source_stamp_ns=frame.stamp_ns,
-                        prob=np.clip(np.rint(prob * 255.0), 0, 255).astype(np.uint8),
-                        prompt=prompt,
-                        segmenter=instance,
-                        latency_ms=max(0.0, (done_ns - frame.stamp_ns) / 1e6),
-                        task_id=tid,
-                        encoding=args.mask_encoding,
+                with failures.guard("camera", f"mask of {frame.robot} frame {frame.frame_id}"):
+                    pub.put(
+                        MaskFrame(
+                            robot=frame.robot,
+                            frame_id=counter(),
+                            stamp_ns=done_ns,
+                            source_frame_id=frame.frame_id,
+                            source_stamp_ns=frame.stamp_ns,
+                            prob=np.clip(np.rint(prob * 255.0), 0, 255).astype(np.uint8),
+                            prompt=prompt,
+                            segmenter=instance,
+                            latency_ms=max(0.0, (done_ns - frame.stamp_ns) / 1e6),
+                            task_id=tid,
+                            encoding=args.mask_encoding,
+                        )
                     )
-                )
                 segmented += 1
                 metrics.masks_out.labels(frame.robot).inc()
                 metrics.latency.observe(max(0.0, (done_ns - frame.stamp_ns) / 1e9))

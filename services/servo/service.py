@@ -288,6 +288,8 @@ def run(args: argparse.Namespace, stop: ShutdownFlag | threading.Event) -> int:
     constraints = FifoSubscriber(
         session, keys.all_robots_key("constraints"), Constraints, capacity=1024
     )
+    failures = metrics.base.failures  # one bad message costs itself, never the loop
+    failures.watch(tasks, joints, constraints)
     info = serve_info(
         session,
         local_service_info(
@@ -308,24 +310,30 @@ def run(args: argparse.Namespace, stop: ShutdownFlag | threading.Event) -> int:
                 metrics.tasks_in.labels(spec.action).inc()
                 log.info("%s task %s: %s %r", spec.robot, spec.task_id, spec.action, spec.prompt,
                          extra=log_ids(spec.robot, spec.task_id))  # fmt: skip
-                if spec.action == "start":
-                    shell.learn_limits(spec.robot)
-                shell.publish(spec.robot, shell.runner(spec.robot).on_task(spec, time.time_ns()))
+                with failures.guard("task", f"task {spec.task_id} of {spec.robot}"):
+                    if spec.action == "start":
+                        shell.learn_limits(spec.robot)
+                    out = shell.runner(spec.robot).on_task(spec, time.time_ns())
+                    shell.publish(spec.robot, out)
             while (js := joints.try_recv()) is not None:
                 busy = True
                 metrics.joints_in.labels(js.robot).inc()
-                shell.publish(js.robot, shell.runner(js.robot).on_joints(js, time.time_ns()))
+                with failures.guard("joints", f"joints of {js.robot}"):
+                    shell.publish(js.robot, shell.runner(js.robot).on_joints(js, time.time_ns()))
             while (c := constraints.try_recv()) is not None:
                 busy = True
                 metrics.constraints_in.labels(c.robot).inc()
-                shell.publish(c.robot, shell.runner(c.robot).on_constraints(c, time.time_ns()))
+                with failures.guard("constraints", f"constraints of {c.robot}"):
+                    out = shell.runner(c.robot).on_constraints(c, time.time_ns())
+                    shell.publish(c.robot, out)
             if time.monotonic() >= next_tick:
                 next_tick = time.monotonic() + args.tick
                 now = time.time_ns()
                 for robot, runner in list(shell.runners.items()):
-                    out = runner.tick(now)
-                    metrics.on_tick(robot, out)
-                    shell.publish(robot, out)
+                    with failures.guard("tick", f"tick of {robot}"):
+                        out = runner.tick(now)
+                        metrics.on_tick(robot, out)
+                        shell.publish(robot, out)
             if not busy:
                 time.sleep(0.001)  # three channels, no joint wait: poll at 1 kHz when idle
     finally:

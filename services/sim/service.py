@@ -182,6 +182,7 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
         serve_info,
     )
     from services.bus.session import open_session
+    from services.sim.guard import check_command
     from services.sim.loop import LoopConfig
     from services.sim.oracle import oracle_key
     from services.sim.robot import SimRobot
@@ -219,6 +220,8 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
     tasks = FifoSubscriber(session, keys.all_robots_key("task"), TaskSpec)
     statuses = FifoSubscriber(session, keys.all_robots_key("status"), TaskStatus, capacity=1024)
     masks = LatestSubscriber(session, keys.all_robots_key("mask"), MaskFrame, capacity=64)
+    failures = metrics.base.failures  # one bad message costs itself, never the loop
+    failures.watch(commands, tasks, statuses, masks)
     lock = threading.Lock()  # the oracle answers from its own threads
 
     def oracle(rid: str):  # type: ignore[no-untyped-def]
@@ -303,14 +306,15 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
                              spec.task_id, robot.run.task_id,
                              extra=log_ids(spec.robot, spec.task_id))  # fmt: skip
                     continue
-                with lock:
-                    note = robot.begin_task(
-                        spec.task_id, spec.prompt, spec.grasp, tuple(spec.constraints)
-                    )
-                last_cmd[spec.robot] = 0
-                log.info("%s task %s %r: %s", spec.robot, spec.task_id, spec.prompt, note,
-                         extra=log_ids(spec.robot, spec.task_id))  # fmt: skip
-                publish(spec.robot, camera=True)
+                with failures.guard("task", f"task {spec.task_id} of {spec.robot}"):
+                    with lock:
+                        note = robot.begin_task(
+                            spec.task_id, spec.prompt, spec.grasp, tuple(spec.constraints)
+                        )
+                    last_cmd[spec.robot] = 0
+                    log.info("%s task %s %r: %s", spec.robot, spec.task_id, spec.prompt, note,
+                             extra=log_ids(spec.robot, spec.task_id))  # fmt: skip
+                    publish(spec.robot, camera=True)
             # every queued command first, then one frame per robot that moved: a frame published
             # between two queued commands would show a state older than the second one
             moved: dict[str, None] = {}
@@ -319,7 +323,12 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
                 robot = robots.get(cmd.robot)
                 if robot is None:
                     continue
-                with lock:
+                refusal = check_command(cmd, config.geometry.lower, config.geometry.upper)
+                if refusal is not None:  # not applied: the robot keeps its last target
+                    failures.refused("command", f"{cmd.robot}: {refusal}")
+                    continue
+                note = None
+                with failures.guard("command", f"command {cmd.frame_id} of {cmd.robot}"), lock:
                     sim_t0, wall_t0 = robot.physics.time, time.perf_counter()
                     note = robot.apply(cmd)
                     sim_s = robot.physics.time - sim_t0
@@ -329,7 +338,8 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
                 last_cmd[cmd.robot] = time.time_ns()
                 moved[cmd.robot] = None
             for rid in moved:
-                publish(rid, camera=True)
+                with failures.guard("camera", f"frame of {rid}"):
+                    publish(rid, camera=True)
                 next_due[rid] = time.time_ns() + period_ns
             while (mask := masks.try_recv()) is not None:
                 robot = robots.get(mask.robot)
@@ -367,7 +377,8 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
                     continue
                 next_due[rid] = now + period_ns
                 idle = robot.run is None or now - last_cmd[rid] > keepalive_ns
-                publish(rid, camera=idle)
+                with failures.guard("camera", f"frame of {rid}"):
+                    publish(rid, camera=idle)
             if not busy:
                 stop.wait(0.001)
     finally:

@@ -145,7 +145,10 @@ class ChannelSubscriber(Generic[M]):
     """A subscriber over a Zenoh channel, read (and decoded) by the consumer's own thread.
 
     Messages that break the contract are counted in ``rejected``, logged, and skipped: one bad
-    producer must not stop a service. ``recv`` returns None on timeout and once closed.
+    producer must not stop a service. ``on_reject(key, exc)``, when set (e.g. by
+    ``MessageFailures.watch``), is told of each, to count it in the service's metrics. Whatever
+    a sample holds, ``recv`` never raises for it. ``recv`` returns None on timeout and once
+    closed.
     """
 
     def __init__(
@@ -158,7 +161,10 @@ class ChannelSubscriber(Generic[M]):
         self.key = key
         self.message_type = message_type
         self.rejected = 0
-        self.last_error: ContractError | None = None
+        self.last_error: Exception | None = None
+        self.on_reject: Callable[[str, Exception], object] | None = None
+        self.on_error: Callable[[str, Exception], object] | None = None
+        """Told of each exception a :meth:`run_in_thread` consumer raised (after it is logged)."""
         self._closed = threading.Event()
         self._sub = session.declare_subscriber(key, handler)
         # Read from the handler, not the subscriber: a thread blocked in recv() holds a borrow
@@ -176,11 +182,17 @@ class ChannelSubscriber(Generic[M]):
             return None
         try:
             return decode_sample(sample, self.message_type)
-        except ContractError as exc:
+        except Exception as exc:  # ContractError; anything else is a bug, but must not kill us
             self.rejected += 1
             self.last_error = exc
             if self.rejected == 1 or self.rejected % 100 == 0:
                 log.warning("rejected message %d on %s: %s", self.rejected, sample.key_expr, exc)
+            hook = self.on_reject
+            if hook is not None:
+                try:
+                    hook(str(sample.key_expr), exc)
+                except Exception:
+                    log.exception("on_reject hook of %s failed", self.key)
             return None
 
     def try_recv(self) -> M | None:
@@ -249,8 +261,12 @@ class ChannelSubscriber(Generic[M]):
             for msg in self:
                 try:
                     fn(msg)
-                except Exception:
+                except Exception as exc:
                     log.exception("consumer of %s failed on %s", self.key, msg.schema)
+                    hook = self.on_error
+                    if hook is not None:
+                        with contextlib.suppress(Exception):
+                            hook(self.key, exc)
 
         thread = threading.Thread(target=loop, name=name or f"consume:{self.key}", daemon=True)
         self._threads.append(thread)
