@@ -22,7 +22,7 @@ from services.bus.messages import SegmentReply, SegmentRequest, decode_png
 from services.gateway.app import create_app
 from services.gateway.bus import InMemoryBus
 from services.gateway.security import SecuritySettings
-from services.gateway.segment import ImageError, decode_image, image_size, parse_form_data
+from services.gateway.segment import ImageError, decode_image, image_size
 from services.gateway.settings import MAX_PROMPT_LENGTH
 
 pytestmark = pytest.mark.timeout(120)
@@ -219,22 +219,34 @@ def test_openapi_documents_both_upload_forms_and_the_png_answer(client: TestClie
 # ------------------------------------------------------------------------------------ pure
 
 
-def test_form_parsing_is_byte_exact() -> None:
-    data = bytes(range(256)) * 8 + b"\r\n--\r\n\r\n--x"
-    req = httpx.Request(
-        "POST",
-        "http://gw/v1/segment",
+def test_form_parsing_is_byte_exact(client: TestClient, bus: InMemoryBus) -> None:
+    """python-multipart (Starlette's form parser) hands the file over byte for byte, even when
+    it holds CRLFs and boundary-like runs; a truncated or boundary-less body is a 422."""
+    bus.serve_segment("seg-a", brightness)
+    img = picture(9, 11, seed=4)
+    data = png_bytes(img) + b"\r\n--\r\n\r\n--x"  # trailing bytes after IEND: still a PNG
+    r = client.post(
+        "/v1/segment",
         files={"image": ("a b.png", data, "image/png")},
         data={"prompt": "the r\u00e9d marker"},
     )
-    parts = parse_form_data(req.read(), req.headers["content-type"])
-    assert parts["image"].data == data and parts["image"].filename == "a b.png"
-    assert parts["image"].content_type == "image/png"
-    assert parts["prompt"].data.decode() == "the r\u00e9d marker"
-    with pytest.raises(ImageError, match="boundary"):
-        parse_form_data(b"", "multipart/form-data")
-    with pytest.raises(ImageError, match="truncated"):
-        parse_form_data(req.read()[:-10], req.headers["content-type"])
+    assert r.status_code == 200, r.text
+    ((_, sent),) = bus.segment_requests
+    assert np.array_equal(sent.image, img) and sent.prompt == "the r\u00e9d marker"
+    req = httpx.Request(
+        "POST", "http://gw/v1/segment", files={"image": ("a.png", data, "image/png")}
+    )
+    body, ctype = req.read(), req.headers["content-type"]
+    for bad_body, bad_type in ((body[:-10], ctype), (body, "multipart/form-data")):
+        r = client.post("/v1/segment", content=bad_body, headers={"content-type": bad_type})
+        assert r.status_code == 422, r.text
+        assert r.json()["detail"][0]["type"] in ("multipart_invalid", "image_missing"), r.text
+
+
+def test_the_hand_written_multipart_parser_is_gone() -> None:
+    import services.gateway.segment as segment
+
+    assert not hasattr(segment, "parse_form_data") and not hasattr(segment, "FormPart")
 
 
 def test_image_size_reads_headers_only() -> None:

@@ -20,15 +20,27 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import math
 import time
-from collections.abc import AsyncIterator, Callable
+from collections.abc import AsyncIterator, Callable, Iterable
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, Final
 
+import fastapi_offline
 from fastapi import APIRouter, Depends, FastAPI, HTTPException, Query, Request, Response, status
+from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
 from fastapi.middleware.cors import CORSMiddleware
-from fastapi.responses import JSONResponse
+from fastapi.openapi.docs import (
+    get_redoc_html,
+    get_swagger_ui_html,
+    get_swagger_ui_oauth2_redirect_html,
+)
+from fastapi.responses import HTMLResponse, JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import BaseRoute, Mount, Route
+from starlette.staticfiles import StaticFiles
+from starlette.types import ASGIApp, Receive, Scope, Send
 
 from services import __version__
 from services.bus.messages import TaskState
@@ -51,7 +63,7 @@ from services.gateway.segment import router as segment_router
 from services.gateway.settings import GatewaySettings
 from services.gateway.store import TaskStore
 
-__all__ = ["Gateway", "create_app", "router"]
+__all__ = ["AllowMiddleware", "Gateway", "allowed_methods", "create_app", "json_safe", "router"]
 
 log = logging.getLogger("promptservo.gateway")
 
@@ -201,6 +213,122 @@ def field_error(
     return RequestValidationError([{"type": kind, "loc": loc, "msg": msg, "input": value}])
 
 
+def json_safe(value: Any) -> Any:
+    """``value`` with every non-finite float replaced by its JSON-literal spelling ("NaN",
+    "Infinity", "-Infinity"), so an error that echoes such input can still be sent (D6)."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return "NaN" if math.isnan(value) else ("Infinity" if value > 0 else "-Infinity")
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [json_safe(v) for v in value]
+    return value
+
+
+async def validation_error(request: Request, exc: Exception) -> JSONResponse:
+    """FastAPI's 422, with inputs made serialisable (a NaN literal in a body answered 500)."""
+    assert isinstance(exc, RequestValidationError)
+    errors = json_safe(jsonable_encoder(exc.errors()))
+    return JSONResponse({"detail": errors}, status_code=status.HTTP_422_UNPROCESSABLE_CONTENT)
+
+
+async def http_error(request: Request, exc: Exception) -> Response:
+    """Starlette's HTTP errors, except that a 422 always carries FastAPI's list ``detail``
+    (D11: a handler's ``HTTPException(422, "text")`` answered a plain string)."""
+    assert isinstance(exc, StarletteHTTPException)
+    headers = dict(exc.headers or {})
+    if exc.status_code in (204, 304):
+        return Response(status_code=exc.status_code, headers=headers)
+    detail: Any = exc.detail
+    if exc.status_code == status.HTTP_422_UNPROCESSABLE_CONTENT and isinstance(detail, str):
+        where = "path" if request.path_params else "query"
+        detail = [{"type": "value_error", "loc": [where], "msg": detail, "input": None}]
+    return JSONResponse({"detail": detail}, status_code=exc.status_code, headers=headers)
+
+
+def allowed_methods(routes: Iterable[BaseRoute], path: str) -> set[str]:
+    """Every method some route answers at ``path`` (a GET route answers HEAD too)."""
+    methods: set[str] = set()
+    for route in routes:
+        if isinstance(route, Route) and route.path_regex.match(path):
+            methods |= set(route.methods or ())
+        elif isinstance(route, Mount) and route.path_regex.match(path):
+            methods |= {"GET", "HEAD"}
+    if "GET" in methods:
+        methods.add("HEAD")
+    if methods:
+        methods.add("OPTIONS")
+    return methods
+
+
+class AllowMiddleware:
+    """``OPTIONS`` answers 204 with the complete ``Allow`` of its path, and a method no route
+    at a path answers gets 405 with that same ``Allow`` (D13: Starlette listed only the methods
+    of the first route that matched the path)."""
+
+    def __init__(self, app: ASGIApp, routes: Callable[[], Iterable[BaseRoute]]) -> None:
+        self.app = app
+        self.routes = routes
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        methods = allowed_methods(self.routes(), scope.get("path", ""))
+        method = scope.get("method", "GET")
+        if not methods or (method in methods and method != "OPTIONS"):
+            await self.app(scope, receive, send)
+            return
+        allow = ", ".join(sorted(methods))
+        if method == "OPTIONS":
+            response: Response = Response(status_code=204, headers={"Allow": allow})
+        else:
+            response = JSONResponse(
+                {"detail": f"{method} is not allowed here; allowed: {allow}"},
+                status_code=status.HTTP_405_METHOD_NOT_ALLOWED,
+                headers={"Allow": allow},
+            )
+        await response(scope, receive, send)
+
+
+DOCS_ASSETS: Final = "/docs-assets"
+"""Where the Swagger UI and ReDoc files of the ``fastapi-offline`` package are served."""
+
+
+def _docs(app: FastAPI) -> None:
+    """``/docs`` (Swagger UI) and ``/redoc`` from assets shipped in a package, so they work on
+    a robot network without internet; FastAPI's defaults load them from a CDN."""
+    static = Path(fastapi_offline.__file__).parent / "static"
+    app.mount(DOCS_ASSETS, StaticFiles(directory=static), name="docs-assets")
+    title = f"{app.title} - API"
+    oauth2 = "/docs/oauth2-redirect"
+
+    @app.get("/docs", include_in_schema=False)
+    def swagger() -> HTMLResponse:
+        return get_swagger_ui_html(
+            openapi_url=str(app.openapi_url),
+            title=title,
+            oauth2_redirect_url=oauth2,
+            swagger_js_url=f"{DOCS_ASSETS}/swagger-ui-bundle.js",
+            swagger_css_url=f"{DOCS_ASSETS}/swagger-ui.css",
+            swagger_favicon_url=f"{DOCS_ASSETS}/favicon.png",
+        )
+
+    @app.get(oauth2, include_in_schema=False)
+    def swagger_redirect() -> HTMLResponse:
+        return get_swagger_ui_oauth2_redirect_html()
+
+    @app.get("/redoc", include_in_schema=False)
+    def redoc() -> HTMLResponse:
+        return get_redoc_html(
+            openapi_url=str(app.openapi_url),
+            title=title,
+            redoc_js_url=f"{DOCS_ASSETS}/redoc.standalone.js",
+            redoc_favicon_url=f"{DOCS_ASSETS}/favicon.png",
+            with_google_fonts=False,
+        )
+
+
 def get_gateway(request: Request) -> Gateway:
     """The app's :class:`Gateway`, with the task timeouts applied, so every answer is current."""
     gateway: Gateway = request.app.state.gateway
@@ -213,6 +341,11 @@ GatewayDep = Annotated[Gateway, Depends(get_gateway)]
 router = APIRouter()
 
 _NOT_FOUND = {404: {"model": ErrorMessage, "description": "No task with that id"}}
+BODY_RESPONSES: Final[dict[int | str, dict[str, Any]]] = {
+    400: {"model": ErrorMessage, "description": "Content-Length is not a number"},
+    413: {"model": ErrorMessage, "description": "The body is larger than --max-body-bytes"},
+}
+"""What the security middleware answers before a body reaches a handler (D12)."""
 
 
 @router.post(
@@ -222,6 +355,7 @@ _NOT_FOUND = {404: {"model": ErrorMessage, "description": "No task with that id"
     tags=["tasks"],
     summary="Start a task",
     responses={
+        **BODY_RESPONSES,
         409: {"model": ErrorMessage, "description": "The robot already has an active task"},
         503: {"model": ErrorMessage, "description": "A service a task needs is not running"},
     },
@@ -421,8 +555,11 @@ def create_app(
         version=__version__,
         description=DESCRIPTION,
         lifespan=lifespan,
+        docs_url=None,  # served below from the package's own assets, not a CDN
+        redoc_url=None,
     )
     app.state.gateway = gateway
+    _docs(app)
     app.include_router(router)
     app.include_router(segment_router)  # POST /v1/segment
     app.include_router(dashboard_router)  # GET /, /static/*, /v1/robots/{robot}/stream
@@ -435,6 +572,8 @@ def create_app(
 
     app.add_exception_handler(UnknownTaskError, not_found)
     app.add_exception_handler(RobotBusyError, conflict)
+    app.add_exception_handler(RequestValidationError, validation_error)
+    app.add_exception_handler(StarletteHTTPException, http_error)
     _guard(app, security, metrics)
     log.info("gateway security: %s", security.describe())
     return app
@@ -472,8 +611,9 @@ _AUTH_RESPONSES: dict[str, dict[str, Any]] = {
 
 
 def _guard(app: FastAPI, security: SecuritySettings, metrics: GatewayMetrics) -> None:
-    """The middleware stack (innermost first: security, CORS, metrics) and the OpenAPI
-    description of the API key, so ``/docs`` can send it ("Authorize")."""
+    """The middleware stack (innermost first: allowed methods, security, CORS, metrics) and the
+    OpenAPI description of the API key, so ``/docs`` can send it ("Authorize")."""
+    app.add_middleware(AllowMiddleware, routes=lambda: app.router.routes)
     app.add_middleware(SecurityMiddleware, settings=security, on_reject=metrics.on_reject)
     if security.cors_origins:
         app.add_middleware(

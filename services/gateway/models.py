@@ -19,7 +19,12 @@ from services.bus.messages import TaskState
 from services.composer.constraints import CONSTRAINTS
 from services.gateway.bus import RobotSighting
 from services.gateway.registry import TaskEvent, TaskRecord
-from services.gateway.settings import DEFAULT_CONSTRAINTS, MAX_PROMPT_LENGTH
+from services.gateway.settings import (
+    DEFAULT_CONSTRAINTS,
+    MAX_PROMPT_LENGTH,
+    PROMPT_PATTERN,
+    prompt_problem,
+)
 
 __all__ = [
     "CONSTRAINT_NAMES",
@@ -65,7 +70,7 @@ class TaskCreate(BaseModel):
         json_schema_extra={
             "examples": [
                 {
-                    "robot": "arm-0",
+                    "robot": "robot-0",
                     "prompt": "grasp the yellow banana",
                     "constraints": ["p2p", "par"],
                     "grasp": True,
@@ -77,14 +82,18 @@ class TaskCreate(BaseModel):
     robot: str | None = Field(
         default=None,
         description="Robot id; may be omitted while exactly one robot is connected.",
-        examples=["arm-0"],
+        examples=["robot-0"],
     )
     prompt: str = Field(
         description=(
             f"Referring expression of the target, 1-{MAX_PROMPT_LENGTH} characters "
             "(surrounding whitespace is dropped)."
         ),
-        json_schema_extra={"minLength": 1, "maxLength": MAX_PROMPT_LENGTH},
+        json_schema_extra={
+            "minLength": 1,
+            "maxLength": MAX_PROMPT_LENGTH,
+            "pattern": PROMPT_PATTERN,
+        },
         examples=["grasp the yellow banana"],
     )
     constraints: list[ConstraintName] = Field(
@@ -95,7 +104,11 @@ class TaskCreate(BaseModel):
             "l2l line-to-line, par parallel lines."
         ),
     )
-    grasp: bool = Field(default=True, description="Close the gripper on the target at the end.")
+    grasp: bool = Field(
+        default=True,
+        strict=True,  # true or false only: "yes", 1 or "true" are refused, not guessed at
+        description="Close the gripper on the target at the end.",
+    )
 
     @field_validator("robot")
     @classmethod
@@ -111,16 +124,16 @@ class TaskCreate(BaseModel):
     @classmethod
     def _prompt(cls, value: str) -> str:
         text = value.strip()
-        if not text:
-            raise _error(
-                "prompt_empty", "prompt is empty: say what to look for, e.g. 'the yellow banana'"
+        problem = prompt_problem(text)
+        if problem is not None:
+            kind = (
+                "prompt_empty"
+                if not text
+                else "prompt_too_long"
+                if len(text) > MAX_PROMPT_LENGTH
+                else "prompt_invalid"
             )
-        if len(text) > MAX_PROMPT_LENGTH:
-            raise _error(
-                "prompt_too_long",
-                f"prompt has {len(text)} characters; at most {MAX_PROMPT_LENGTH} are accepted "
-                "(a referring expression, not a paragraph)",
-            )
+            raise _error(kind, problem)
         return text
 
     @field_validator("constraints")

@@ -18,7 +18,8 @@ Events stream through it):
   early exit), so the time taken says nothing about a key; logs and metrics name a key only by
   its fingerprint (the first 12 hex digits of its digest), never by the key;
 * per key (per client address when auth is off), a token bucket limits ``/v1/`` requests
-  (429 with ``Retry-After``);
+  (429 with ``Retry-After``); requests without a valid key are limited too, per client address,
+  so guessing keys costs the same rate as using one;
 * a body larger than ``max_body_bytes`` is refused with 413, by its ``Content-Length`` before
   the app reads anything, or while a chunked body arrives.
 
@@ -453,6 +454,10 @@ class SecurityMiddleware:
         method = scope.get("method", "GET")
         if is_protected(path):
             who, problem = self._authenticate(scope)
+            if problem is not None and self.buckets is not None:
+                who = f"anonymous:{_client(scope)}"  # refused attempts count against the client
+                if await self._over_limit(scope, receive, send, who):
+                    return
             if problem is not None:
                 kind, detail = problem
                 self._reject(kind)
@@ -461,26 +466,32 @@ class SecurityMiddleware:
                     scope, receive, send, 401, detail, {"WWW-Authenticate": 'Bearer realm="api"'}
                 )
                 return
-            if self.buckets is not None:
-                wait = self.buckets.take(who)
-                if wait > 0:
-                    self._reject("rate_limited")
-                    retry = max(1, math.ceil(wait))
-                    limit = self.buckets.limit
-                    await self._refuse(
-                        scope,
-                        receive,
-                        send,
-                        429,
-                        f"rate limit of {limit.describe()} exceeded for this "
-                        f"{'API key' if self.settings.auth else 'client'}; retry in {retry} s",
-                        {"Retry-After": str(retry)},
-                    )
-                    return
+            if self.buckets is not None and await self._over_limit(scope, receive, send, who):
+                return
         if scope["type"] == "http":
             await self._limit_body(scope, receive, send)
         else:
             await self.app(scope, receive, send)
+
+    async def _over_limit(self, scope: Scope, receive: Receive, send: Send, who: str) -> bool:
+        """Take one request from ``who``'s bucket; True (after answering 429) when empty."""
+        assert self.buckets is not None
+        wait = self.buckets.take(who)
+        if wait <= 0:
+            return False
+        self._reject("rate_limited")
+        retry = max(1, math.ceil(wait))
+        whom = "API key" if who.startswith("key:") else "client"
+        await self._refuse(
+            scope,
+            receive,
+            send,
+            429,
+            f"rate limit of {self.buckets.limit.describe()} exceeded for this {whom}; "
+            f"retry in {retry} s",
+            {"Retry-After": str(retry)},
+        )
+        return True
 
     def _authenticate(self, scope: Scope) -> tuple[str, tuple[Rejection, str] | None]:
         """``(caller id, None)``, or ``("", (rejection, message))``."""

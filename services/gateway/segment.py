@@ -9,8 +9,8 @@ PNG of the input's size.
 Two upload forms, because both are what clients reach for: ``multipart/form-data`` with an
 ``image`` file part and a ``prompt`` text part (a browser form, ``curl -F``), or the image
 bytes as the raw body (``Content-Type: image/png`` or ``image/jpeg``, ``curl --data-binary``)
-with ``?prompt=``. The multipart body is parsed here (:func:`parse_form_data`), so the gateway
-needs no extra dependency for it.
+with ``?prompt=``. The multipart body is parsed by python-multipart (through Starlette's
+``Request.form()``, FastAPI's own upload path), not by hand.
 
 The image size is read from the PNG or JPEG header before anything is decoded, so a small
 file that claims a huge image (a decompression bomb) is refused without allocating it.
@@ -20,14 +20,13 @@ from __future__ import annotations
 
 import random
 import struct
-from dataclasses import dataclass
-from email.message import Message as EmailMessage
 from typing import Annotated, Any, Final
 
 import numpy as np
 from fastapi import APIRouter, HTTPException, Query, Request, Response, status
 from fastapi.exceptions import RequestValidationError
 from starlette.concurrency import run_in_threadpool
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from services.bus.messages import ContractError, SegmentRequest, encode_png
 from services.gateway.bus import (
@@ -37,16 +36,15 @@ from services.gateway.bus import (
     SegmentTimeout,
     SegmentUnavailable,
 )
-from services.gateway.settings import MAX_PROMPT_LENGTH
+from services.gateway.settings import MAX_PROMPT_LENGTH, PROMPT_PATTERN, prompt_problem
 
 __all__ = [
     "DEFAULT_TIMEOUT_S",
     "MAX_PIXELS",
-    "FormPart",
+    "MIN_TIMEOUT_S",
     "ImageError",
     "decode_image",
     "image_size",
-    "parse_form_data",
     "router",
     "segment_image",
 ]
@@ -55,6 +53,11 @@ SEGMENTER: Final = "segmenter"
 DEFAULT_TIMEOUT_S: Final = 10.0
 """How long the gateway waits for the segmenter (a cold GPU model can take a few seconds)."""
 MAX_TIMEOUT_S: Final = 60.0
+MIN_TIMEOUT_S: Final = 0.1
+"""Shortest wait accepted: less cannot cover one bus round trip, so it could only time out
+(``timeout_s=5e-324`` was accepted)."""
+MAX_FORM_PARTS: Final = 8
+"""Parts a form may have (it needs two: ``image`` and ``prompt``)."""
 MAX_PIXELS: Final = 25_000_000
 """Largest image accepted (5000 x 5000): the segmenter works at a few hundred pixels anyway,
 and the mask comes back at the input size."""
@@ -131,79 +134,13 @@ def decode_image(data: bytes, *, max_pixels: int = MAX_PIXELS) -> np.ndarray:
     return np.ascontiguousarray(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
 
 
-@dataclass(frozen=True)
-class FormPart:
-    """One part of a ``multipart/form-data`` body."""
-
-    name: str
-    data: bytes
-    filename: str | None = None
-    content_type: str | None = None
-
-
-def _header(name: str, value: str) -> EmailMessage:
-    """A header in a message of its own, to read its parameters with RFC 2231 quoting."""
-    msg = EmailMessage()
-    msg[name] = value
-    return msg
-
-
-def parse_form_data(body: bytes, content_type: str) -> dict[str, FormPart]:
-    """The named parts of a ``multipart/form-data`` body (RFC 7578), byte-exact.
-
-    Parts are split on ``CRLF--boundary``, as the RFC defines the delimiter, so binary content
-    is never touched. A repeated name keeps its first part. ``ImageError`` if malformed.
-    """
-    boundary = _header("content-type", content_type).get_param("boundary")
-    if not isinstance(boundary, str) or not boundary:
-        raise ImageError("multipart/form-data without a boundary parameter in Content-Type")
-    delimiter = b"\r\n--" + boundary.encode("latin-1")
-    chunks = (b"\r\n" + body).split(delimiter)
-    if len(chunks) < 2:
-        raise ImageError("the multipart body does not contain its boundary")
-    parts: dict[str, FormPart] = {}
-    for chunk in chunks[1:]:
-        if chunk.startswith(b"--"):
-            break  # the close delimiter; what follows is the epilogue
-        line_end = chunk.find(b"\r\n")
-        if line_end < 0 or chunk[:line_end].strip(b" \t"):
-            raise ImageError("malformed multipart body: junk after a boundary")
-        head, sep, data = chunk[line_end + 2 :].partition(b"\r\n\r\n")
-        if not sep:
-            raise ImageError("malformed multipart body: a part has no blank line after headers")
-        headers: dict[str, str] = {}
-        for raw in head.split(b"\r\n"):
-            key, colon, value = raw.decode("utf-8", "replace").partition(":")
-            if colon:
-                headers[key.strip().lower()] = value.strip()
-        disposition = _header("content-disposition", headers.get("content-disposition", ""))
-        name = disposition.get_param("name", header="content-disposition")
-        if not isinstance(name, str):
-            continue  # a part without a name is not a form field
-        filename = disposition.get_param("filename", header="content-disposition")
-        parts.setdefault(
-            name,
-            FormPart(
-                name,
-                data,
-                filename if isinstance(filename, str) else None,
-                headers.get("content-type"),
-            ),
-        )
-    else:
-        raise ImageError("the multipart body is truncated (no closing boundary)")
-    return parts
-
-
 def check_prompt(prompt: str | None) -> str:
-    """The prompt stripped; ``ValueError`` with what to send when empty or too long."""
+    """The prompt stripped; ``ValueError`` with what to send when empty, too long, or holding
+    control characters."""
     text = (prompt or "").strip()
-    if not text:
-        raise ValueError("prompt is empty: say what to segment, e.g. 'the yellow banana'")
-    if len(text) > MAX_PROMPT_LENGTH:
-        raise ValueError(
-            f"prompt has {len(text)} characters; at most {MAX_PROMPT_LENGTH} are accepted"
-        )
+    problem = prompt_problem(text)
+    if problem is not None:
+        raise ValueError(problem.replace("say what to look for", "say what to segment"))
     return text
 
 
@@ -239,7 +176,10 @@ def _invalid(kind: str, loc: tuple[str, ...], msg: str) -> RequestValidationErro
 
 
 async def _read_upload(request: Request, query_prompt: str | None) -> tuple[bytes, str | None]:
-    """``(image bytes, prompt)`` from a multipart or raw upload; 422/415 when neither fits."""
+    """``(image bytes, prompt)`` from a multipart or raw upload; 422/415 when neither fits.
+
+    A multipart body is parsed by Starlette's ``Request.form()`` (python-multipart underneath,
+    FastAPI's own upload parser), with a part count bounded like the body size."""
     ctype = request.headers.get("content-type", "")
     media = ctype.split(";", 1)[0].strip().lower()
     if media not in ("multipart/form-data", *_RAW_TYPES):
@@ -251,28 +191,48 @@ async def _read_upload(request: Request, query_prompt: str | None) -> tuple[byte
                 "(Content-Type image/png or image/jpeg) with ?prompt="
             ),
         )
-    body = await request.body()
-    if len(body) > MAX_UPLOAD_BYTES:
-        raise HTTPException(
-            status.HTTP_413_REQUEST_ENTITY_TOO_LARGE,
-            detail=f"the upload is {len(body):,} bytes; at most {MAX_UPLOAD_BYTES:,} are accepted",
-        )
     if media != "multipart/form-data":
+        body = await request.body()
+        _check_size(len(body))
         return body, query_prompt
     try:
-        parts = parse_form_data(body, ctype)
-    except ImageError as exc:
-        raise _invalid("multipart_invalid", ("body",), str(exc)) from None
-    image = parts.get("image")
-    if image is None:
-        named = ", ".join(sorted(parts)) or "none"
-        raise _invalid(
-            "image_missing",
-            ("body", "image"),
-            f"the form has no 'image' part (parts: {named}); send the file as image=@FILE",
+        form = await request.form(max_files=MAX_FORM_PARTS, max_fields=MAX_FORM_PARTS)
+    except StarletteHTTPException as exc:  # python-multipart refused it (Starlette says why)
+        why = f"malformed multipart body: {exc.detail}"
+        raise _invalid("multipart_invalid", ("body",), why) from None
+    except ValueError as exc:
+        raise _invalid("multipart_invalid", ("body",), f"malformed multipart body: {exc}") from None
+    try:
+        image = form.get("image")
+        if image is None:
+            named = ", ".join(sorted(set(form.keys()))) or "none"
+            raise _invalid(
+                "image_missing",
+                ("body", "image"),
+                f"the form has no 'image' part (parts: {named}); send the file as image=@FILE",
+            )
+        if isinstance(image, str):
+            raise _invalid(
+                "image_missing",
+                ("body", "image"),
+                "the form's 'image' part is a text field, not a file: send it as image=@FILE",
+            )
+        data = await image.read()
+        _check_size(len(data))
+        prompt = form.get("prompt")
+        if prompt is not None and not isinstance(prompt, str):
+            prompt = (await prompt.read(MAX_UPLOAD_BYTES)).decode("utf-8", "replace")
+    finally:
+        await form.close()
+    return data, prompt if prompt is not None else query_prompt
+
+
+def _check_size(n: int) -> None:
+    if n > MAX_UPLOAD_BYTES:
+        raise HTTPException(
+            status.HTTP_413_REQUEST_ENTITY_TOO_LARGE,
+            detail=f"the upload is {n:,} bytes; at most {MAX_UPLOAD_BYTES:,} are accepted",
         )
-    prompt = parts["prompt"].data.decode("utf-8", "replace") if "prompt" in parts else None
-    return image.data, prompt if prompt is not None else query_prompt
 
 
 _REQUEST_BODY: Final[dict[str, Any]] = {
@@ -296,6 +256,7 @@ _REQUEST_BODY: Final[dict[str, Any]] = {
                         "type": "string",
                         "minLength": 1,
                         "maxLength": MAX_PROMPT_LENGTH,
+                        "pattern": PROMPT_PATTERN,
                         "description": "What to segment, e.g. 'the yellow banana'",
                     },
                 },
@@ -322,6 +283,8 @@ router = APIRouter()
                 "X-Segmenter (instance), X-Segment-Latency-Ms, X-Mask-Size (WxH)."
             ),
         },
+        400: {"description": "Content-Length is not a number"},
+        413: {"description": "The body is larger than --max-body-bytes"},
         415: {"description": "Neither multipart/form-data nor a PNG/JPEG body"},
         422: {"description": "Unreadable image, or empty or over-long prompt"},
         502: {"description": "The segmenter refused the request or answered wrongly"},
@@ -338,7 +301,7 @@ async def segment(
     ] = None,
     timeout_s: Annotated[
         float,
-        Query(gt=0, le=MAX_TIMEOUT_S, description="Seconds to wait for the segmenter."),
+        Query(ge=MIN_TIMEOUT_S, le=MAX_TIMEOUT_S, description="Seconds to wait for the segmenter."),
     ] = DEFAULT_TIMEOUT_S,
 ) -> Response:
     """Upload an image and a prompt; get the mask PNG (probability x 255, the image's size),

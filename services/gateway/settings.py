@@ -8,6 +8,7 @@ app's; how it joins the bus is :class:`services.bus.session.BusSettings`.
 from __future__ import annotations
 
 import math
+import unicodedata
 from dataclasses import dataclass
 from typing import Final
 
@@ -20,12 +21,43 @@ __all__ = [
     "DEFAULT_WATCHED_SERVICES",
     "ENV_DB",
     "MAX_PROMPT_LENGTH",
+    "PROMPT_PATTERN",
     "GatewaySettings",
+    "prompt_problem",
 ]
 
 MAX_PROMPT_LENGTH: Final = 200
 """Longest prompt accepted, in characters: CLIP's text encoder reads 77 tokens, and a referring
 expression that needs more than about 200 characters is almost certainly not one."""
+
+
+PROMPT_PATTERN: Final = r"^[^\x00-\x1f\x7f-\x9f]*[^\s\x00-\x1f\x7f-\x9f][^\x00-\x1f\x7f-\x9f]*$"
+"""The OpenAPI ``pattern`` of a prompt: something not blank, and no control characters (what
+:func:`prompt_problem` checks, so generated clients and fuzzers know it too)."""
+
+
+def prompt_problem(text: str) -> str | None:
+    """Why ``text`` (already stripped) cannot be a prompt, or None.
+
+    Control characters (NUL, escapes, line breaks, category Cc) and lone surrogates (Cs) are
+    refused: a referring expression never holds them, and downstream they break logs, file
+    names and the tokenizer.
+    """
+    if not text:
+        return "prompt is empty: say what to look for, e.g. 'the yellow banana'"
+    if len(text) > MAX_PROMPT_LENGTH:
+        return (
+            f"prompt has {len(text)} characters; at most {MAX_PROMPT_LENGTH} are accepted "
+            "(a referring expression, not a paragraph)"
+        )
+    for i, ch in enumerate(text):
+        if unicodedata.category(ch) in ("Cc", "Cs"):
+            return (
+                f"prompt holds the control character U+{ord(ch):04X} at position {i}; send "
+                "plain text (no NUL, escapes, tabs or line breaks)"
+            )
+    return None
+
 
 DEFAULT_CONSTRAINTS: Final[tuple[str, ...]] = ("p2p", "par")
 """Point-to-point plus parallel-line: reach the object and align the gripper with its axis."""
