@@ -38,9 +38,9 @@ from fastapi.openapi.docs import (
 )
 from fastapi.responses import HTMLResponse, JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
-from starlette.routing import BaseRoute, Mount, Route
+from starlette.routing import BaseRoute, Match, Mount
 from starlette.staticfiles import StaticFiles
-from starlette.types import ASGIApp, Receive, Scope, Send
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from services import __version__
 from services.bus.messages import TaskState
@@ -246,25 +246,32 @@ async def http_error(request: Request, exc: Exception) -> Response:
     return JSONResponse({"detail": detail}, status_code=exc.status_code, headers=headers)
 
 
-def allowed_methods(routes: Iterable[BaseRoute], path: str) -> set[str]:
-    """Every method some route answers at ``path`` (a GET route answers HEAD too)."""
+_METHODS: Final = ("GET", "HEAD", "POST", "PUT", "PATCH", "DELETE")
+
+
+def allowed_methods(routes: Iterable[BaseRoute], scope: Scope) -> set[str]:
+    """Every method some route answers at the scope's path (asked through Starlette's own
+    ``Route.matches``, so included routers count too); empty when no route has the path."""
     methods: set[str] = set()
-    for route in routes:
-        if isinstance(route, Route) and route.path_regex.match(path):
-            methods |= set(route.methods or ())
-        elif isinstance(route, Mount) and route.path_regex.match(path):
-            methods |= {"GET", "HEAD"}
-    if "GET" in methods:
-        methods.add("HEAD")
+    for method in _METHODS:
+        probe = {**scope, "method": method}
+        for route in routes:
+            if isinstance(route, Mount):  # static files: read-only whatever it matches
+                if method in ("GET", "HEAD") and route.matches(probe)[0] is Match.FULL:
+                    methods.add(method)
+                    break
+            elif route.matches(probe)[0] is Match.FULL:
+                methods.add(method)
+                break
     if methods:
         methods.add("OPTIONS")
     return methods
 
 
 class AllowMiddleware:
-    """``OPTIONS`` answers 204 with the complete ``Allow`` of its path, and a method no route
-    at a path answers gets 405 with that same ``Allow`` (D13: Starlette listed only the methods
-    of the first route that matched the path)."""
+    """``OPTIONS`` answers 204 with the complete ``Allow`` of its path, and every 405 carries
+    that same ``Allow`` (D13: Starlette listed only the methods of the first route that matched
+    the path, e.g. ``POST`` alone for ``/v1/tasks``)."""
 
     def __init__(self, app: ASGIApp, routes: Callable[[], Iterable[BaseRoute]]) -> None:
         self.app = app
@@ -274,21 +281,22 @@ class AllowMiddleware:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
-        methods = allowed_methods(self.routes(), scope.get("path", ""))
-        method = scope.get("method", "GET")
-        if not methods or (method in methods and method != "OPTIONS"):
-            await self.app(scope, receive, send)
-            return
-        allow = ", ".join(sorted(methods))
-        if method == "OPTIONS":
-            response: Response = Response(status_code=204, headers={"Allow": allow})
-        else:
-            response = JSONResponse(
-                {"detail": f"{method} is not allowed here; allowed: {allow}"},
-                status_code=status.HTTP_405_METHOD_NOT_ALLOWED,
-                headers={"Allow": allow},
-            )
-        await response(scope, receive, send)
+        asked = dict(scope)  # the router updates the scope in place (a Mount's root_path)
+        if scope.get("method") == "OPTIONS":
+            methods = allowed_methods(self.routes(), asked)
+            if methods:
+                allow = ", ".join(sorted(methods))
+                await Response(status_code=204, headers={"Allow": allow})(scope, receive, send)
+                return
+
+        async def send_with_allow(message: Message) -> None:
+            if message["type"] == "http.response.start" and message.get("status") == 405:
+                allow = ", ".join(sorted(allowed_methods(self.routes(), asked)))
+                headers = [(k, v) for k, v in message.get("headers", []) if k.lower() != b"allow"]
+                message = {**message, "headers": [*headers, (b"allow", allow.encode())]}
+            await send(message)
+
+        await self.app(scope, receive, send_with_allow)
 
 
 DOCS_ASSETS: Final = "/docs-assets"
