@@ -297,7 +297,7 @@ def test_joint_state_verdict_needs_its_task_and_a_known_value() -> None:
     assert (back.task_id, back.verdict, back.verdict_reason) == (
         "t-7", "failed", "wrong_object: closed on mug-1, not banana-2"
     )  # fmt: skip
-    assert JointState.VERSION == 2  # v2 added task_id / verdict / verdict_reason
+    assert JointState.VERSION == 3  # v2 added task_id / verdict / verdict_reason; v3 referent
     with pytest.raises(ContractError, match="needs the task_id"):
         JointState(robot="arm-1", frame_id=1, q=[0.0], verdict="succeeded")
     with pytest.raises(ContractError, match="'succeeded', 'failed' or null"):
@@ -637,3 +637,29 @@ def test_signal_handlers_need_the_main_thread() -> None:
     t.start()
     t.join()
     assert errors and "main thread" in str(errors[0])
+
+
+def test_task_status_carries_the_honest_verdict() -> None:
+    st = TaskStatus(robot="arm-1", frame_id=1, task_id="t", state="succeeded",
+                    grasped="lemon-1", referent="banana-2", correct=False)  # fmt: skip
+    back = decode(encode(st), TaskStatus)
+    assert (back.grasped, back.referent, back.correct) == ("lemon-1", "banana-2", False)
+    with pytest.raises(ContractError, match="true or false"):
+        TaskStatus(robot="arm-1", frame_id=1, task_id="t", state="failed", correct="yes")  # type: ignore[arg-type]
+    js = JointState(robot="arm-1", frame_id=1, q=[0.0], task_id="t", referent="banana-2")
+    assert decode(encode(js), JointState).referent == "banana-2"
+
+
+def test_service_info_types_joint_limits_and_active_tasks() -> None:
+    info = ServiceInfo(service="sim", instance="sim-0",
+                       joint_limits={"robot-0": ([-2.0, -2.8, -2.5], [2.0, 2.8, 2.5])},
+                       active_tasks={"robot-0": ("t-1", "the yellow banana")})  # fmt: skip
+    back = decode(encode(info), ServiceInfo)
+    assert back.joint_limits == {"robot-0": ((-2.0, -2.8, -2.5), (2.0, 2.8, 2.5))}
+    assert back.active_tasks == {"robot-0": ("t-1", "the yellow banana")}
+    for bad in ({"robot-0": ([0.0], [0.0])}, {"robot-0": ([0.0, 1.0], [1.0])},
+                {"robot-0": ([float("nan")], [1.0])}, {"a/b": ([0.0], [1.0])}, [1, 2]):  # fmt: skip
+        with pytest.raises(ContractError):
+            ServiceInfo(service="sim", instance="sim-0", joint_limits=bad)  # type: ignore[arg-type]
+    with pytest.raises(ContractError):
+        ServiceInfo(service="segmenter", instance="s", active_tasks={"r": ("bad id!", "x")})

@@ -13,7 +13,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services.bus.messages import MaskFrame, TaskSpec, TaskStatus
+from services.bus.messages import (
+    ContractError,
+    MaskFrame,
+    ServiceInfo,
+    TaskSpec,
+    TaskStatus,
+    decode,
+    encode,
+)
 from services.bus.runtime import rendezvous_owner
 from services.cli import build_parser
 from services.composer.constraints import Heuristics
@@ -22,8 +30,6 @@ from services.composer.wire import to_message
 from services.launcher.up import build_specs
 from services.segmenter.service import ActiveTasks, owned_robots
 from services.sim.oracle import FrameCache, oracle_key
-from services.sim.robot import resolve_target
-from services.sim.scenes import load_grasp_scene
 from services.sim.service import robot_ids, scene_spec
 
 pytestmark = pytest.mark.timeout(90)
@@ -87,15 +93,6 @@ def test_composer_drops_line_constraints_for_round_targets_and_reports_lost() ->
     state.on_task(TaskSpec(robot="r1", frame_id=0, task_id="t2", prompt="x",
                            constraints=("p2p", "par")))  # fmt: skip
     assert state.compose(_mask(bar, "t2")).constraints == ("p2p", "par")
-
-
-def test_sim_resolves_the_prompt_to_its_target() -> None:
-    scene = load_grasp_scene("seed:5").scene  # yellow lemon, green marker, yellow banana
-    kinds = {o.kind: o.id for o in scene.objects}
-    assert resolve_target(scene, "grasp the yellow banana")[0] == kinds["banana"]
-    assert resolve_target(scene, "the green marker")[0] == kinds["marker"]
-    tid, why = resolve_target(scene, "the blue mug")
-    assert tid is None and "names no object" in why
 
 
 def test_frame_cache_keeps_the_newest() -> None:
@@ -196,4 +193,9 @@ def test_a_newcomer_adopts_the_running_tasks_of_its_peers() -> None:
     assert mine.adopt(peer.snapshot()) == 0  # r1's task ended meanwhile, r2 is known
     fresh = ActiveTasks()
     assert fresh.adopt(peer.snapshot()) == 2 and fresh.get("r1").prompt == "the red apple"  # type: ignore[union-attr]
-    assert fresh.adopt({"r3": "junk"}) == 0 and fresh.adopt(None) == 0
+    # the snapshot travels as ServiceInfo.active_tasks, typed and validated on the wire
+    info = ServiceInfo(service="segmenter", instance="seg-1", active_tasks=peer.snapshot())
+    back = decode(encode(info), ServiceInfo)
+    assert ActiveTasks().adopt(back.active_tasks) == 2
+    with pytest.raises(ContractError):
+        ServiceInfo(service="segmenter", instance="seg-1", active_tasks={"r3": "junk"})

@@ -20,7 +20,13 @@ SCENE = Scene(
     ),
 )
 # image (u, v) of each object's centre in a start view: left to right 0, 3, 1, 2, 4
-POSITIONS = {0: (20.0, 100.0), 3: (60.0, 40.0), 1: (100.0, 120.0), 2: (150.0, 90.0), 4: (200.0, 50.0)}
+POSITIONS = {
+    0: (20.0, 100.0),
+    3: (60.0, 40.0),
+    1: (100.0, 120.0),
+    2: (150.0, 90.0),
+    4: (200.0, 50.0),
+}
 
 
 def ref(prompt: str) -> Resolution:

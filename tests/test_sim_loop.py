@@ -183,7 +183,8 @@ def test_a_checkpoint_segments_the_loop_and_fails_cleanly(tmp_path: Path, capsys
 
 def test_sim_batch_reports_both_rates_reasons_and_median(capsys) -> None:
     code = sim(["sim", "batch", "--n", "1", "--seed0", "9", "--segmenter", "oracle",
-                "--max-steps", "40", "--json", "--quiet", "--wording", "grab the {noun}"])  # fmt: skip
+                "--max-steps", "40", "--json", "--quiet",
+                "--wording", "grab the {noun}"])  # fmt: skip
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert code == 0 and out["n"] == 1 and [r["seed"] for r in out["runs"]] == [9]
     assert out["correct_rate"] == out["correct"] and out["success_rate"] == out["successes"]

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from services.composer.tracking import select_constraints
 from services.sim.arm import ArmGeometry, forward_kinematics
 from services.sim.camera_rig import EyeInHandCamera
 from services.sim.scenes import (
@@ -24,7 +25,6 @@ from services.sim.scenes import (
     sample_view_pose,
     visible_ids,
 )
-from services.composer.tracking import select_constraints
 from services.sim.task import FAILURES, GraspTask, Phase, TaskConfig
 from services.world import ROBOT_KINDS, SceneError
 

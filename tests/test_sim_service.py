@@ -79,7 +79,9 @@ def test_the_grasp_and_the_verdict_reach_the_wire_and_the_report(tmp_path: Path)
     assert robot.run is None
 
 
-@pytest.mark.parametrize("prompt", ["0", "the apple and the banana", "香蕉をつかんで", "the laptop"])
+@pytest.mark.parametrize(
+    "prompt", ["0", "the apple and the banana", "香蕉をつかんで", "the laptop"]
+)
 def test_a_prompt_about_nothing_records_a_clear_end(tmp_path: Path, prompt: str) -> None:
     """The recording (video, plot, report) works whatever the prompt names: no referent, many
     referents, non-ASCII, a word the world does not know."""

@@ -384,12 +384,55 @@ class TaskStatus(Message):
         return self.state in TERMINAL_STATES
 
 
+def _joint_limits(value: Any, name: str) -> dict[str, tuple[tuple[float, ...], tuple[float, ...]]]:
+    if not isinstance(value, Mapping):
+        raise ContractError(f"{name} must map robot ids to [q_min, q_max], got {value!r}"[:300])
+    out = {}
+    for robot, pair in value.items():
+        where = f"{name}[{robot!r}]"
+        rid = str(_ident(robot, "robot id"))
+        if isinstance(pair, str) or not isinstance(pair, Sequence) or len(pair) != 2:
+            raise ContractError(f"{where} must be [q_min, q_max], got {pair!r}"[:300])
+        lo, hi = (tuple(float(_real(v, where)) for v in _seq(side, where)) for side in pair)
+        if len(lo) != len(hi) or not lo:
+            raise ContractError(f"{where}: q_min and q_max need the same, non-zero length")
+        if any(a >= b for a, b in zip(lo, hi, strict=True)):
+            raise ContractError(f"{where}: every q_min must be below its q_max")
+        out[rid] = (lo, hi)
+    return out
+
+
+def _seq(value: Any, where: str) -> Sequence[Any]:
+    if isinstance(value, str) or not isinstance(value, Sequence):
+        raise ContractError(f"{where} must be a list of numbers, got {value!r}"[:300])
+    return value
+
+
+def _active_tasks(value: Any, name: str) -> dict[str, tuple[str, str]]:
+    if not isinstance(value, Mapping):
+        raise ContractError(f"{name} must map robot ids to [task_id, prompt], got {value!r}"[:300])
+    out = {}
+    for robot, pair in value.items():
+        where = f"{name}[{robot!r}]"
+        if isinstance(pair, str) or not isinstance(pair, Sequence) or len(pair) != 2:
+            raise ContractError(f"{where} must be [task_id, prompt], got {pair!r}"[:300])
+        rid = str(_ident(robot, "robot id"))
+        out[rid] = (str(_ident(pair[0], "task id")), str(_str(pair[1], where)))
+    return out
+
+
 @_message
 class ServiceInfo(Message):
-    """What a running instance says about itself (served next to its liveliness token)."""
+    """What a running instance says about itself (served next to its liveliness token).
+
+    Version 2 types what travelled untyped in ``details`` before: ``joint_limits`` (robot ->
+    ``(q_min, q_max)``, served by a robot's driver so the servo clamps its commands) and
+    ``active_tasks`` (robot -> ``(task_id, prompt)``, served by a segmenter so an instance
+    started later adopts the running tasks). ``details`` stays for free-form facts.
+    """
 
     TYPE: ClassVar[str] = "service_info"
-    VERSION: ClassVar[int] = 1
+    VERSION: ClassVar[int] = 2
     ROBOT_REQUIRED: ClassVar[bool] = False
 
     robot: str = ""
@@ -403,8 +446,14 @@ class ServiceInfo(Message):
     robots: tuple[str, ...] = ()
     """Robots the instance currently serves (e.g. those it owns by rendezvous hashing)."""
     details: Mapping[str, Any] = field(default_factory=dict)
+    joint_limits: Mapping[str, tuple[tuple[float, ...], tuple[float, ...]]] = field(
+        default_factory=dict
+    )
+    active_tasks: Mapping[str, tuple[str, str]] = field(default_factory=dict)
 
     def _validate(self) -> None:
+        self._set("joint_limits", _joint_limits(self.joint_limits, "ServiceInfo.joint_limits"))
+        self._set("active_tasks", _active_tasks(self.active_tasks, "ServiceInfo.active_tasks"))
         self._set("service", _ident(self.service, "service name"))
         self._set("instance", _ident(self.instance, "instance id"))
         self._set("version", _str(self.version, "ServiceInfo.version"))

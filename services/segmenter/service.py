@@ -31,7 +31,7 @@ import logging
 import os
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -112,23 +112,19 @@ class ActiveTasks:
         self._remember = remember
         self._lock = threading.Lock()
 
-    def snapshot(self) -> dict[str, dict[str, str]]:
-        """``robot -> {"task_id", "prompt"}``: what this instance serves, for a newcomer."""
+    def snapshot(self) -> dict[str, tuple[str, str]]:
+        """``robot -> (task_id, prompt)``: what this instance serves, for a newcomer
+        (``ServiceInfo.active_tasks``)."""
         with self._lock:
-            return {r: {"task_id": a.task_id, "prompt": a.prompt} for r, a in self._active.items()}
+            return {r: (a.task_id, a.prompt) for r, a in self._active.items()}
 
-    def adopt(self, snapshot: object) -> int:
+    def adopt(self, snapshot: Mapping[str, tuple[str, str]]) -> int:
         """Take over a peer's :meth:`snapshot` (robots not known here); returns how many."""
-        if not isinstance(snapshot, dict):
-            return 0
         n = 0
         with self._lock:
-            for robot, entry in snapshot.items():
-                if not isinstance(entry, dict) or robot in self._active:
-                    continue
-                tid, prompt = entry.get("task_id"), entry.get("prompt")
-                if isinstance(tid, str) and isinstance(prompt, str) and tid not in self._ended:
-                    self._active[str(robot)] = Active(tid, prompt)
+            for robot, (tid, prompt) in snapshot.items():
+                if robot not in self._active and tid not in self._ended:
+                    self._active[robot] = Active(tid, prompt)
                     n += 1
         return n
 
@@ -367,7 +363,7 @@ def run(args: argparse.Namespace, stop: ShutdownFlag | threading.Event) -> int:
     adopted = 0
     for peer in query_info(session, SERVICE, timeout=1.0):
         if peer.instance != instance:
-            adopted += table.adopt(peer.details.get("active"))
+            adopted += table.adopt(peer.active_tasks)
     if adopted:
         log.info("adopted %d running task(s) from the live segmenters", adopted)
     owned: list[str] = []
@@ -381,11 +377,8 @@ def run(args: argparse.Namespace, stop: ShutdownFlag | threading.Event) -> int:
             instance,
             started_ns=started,
             robots=tuple(owned),
-            details={
-                "oracle": bool(args.oracle),
-                "device": args.device,
-                "active": table.snapshot(),
-            },
+            details={"oracle": bool(args.oracle), "device": args.device},
+            active_tasks=table.snapshot(),
         )
 
     info = Responder(session, keys.info_key(SERVICE, instance), None, describe)

@@ -220,14 +220,10 @@ class _Shell:
             return
         self.limits_known.add(robot)
         for info in query_info(self.session, None, timeout=0.5):  # type: ignore[arg-type]
-            lim = info.details.get("joint_limits", {}).get(robot)
-            if isinstance(lim, dict) and "q_min" in lim and "q_max" in lim:
+            lim = info.joint_limits.get(robot)
+            if lim is not None:
                 try:
-                    cfg = dataclasses.replace(
-                        self.controller,
-                        q_min=tuple(float(v) for v in lim["q_min"]),
-                        q_max=tuple(float(v) for v in lim["q_max"]),
-                    )
+                    cfg = dataclasses.replace(self.controller, q_min=lim[0], q_max=lim[1])
                 except (TypeError, ValueError) as exc:
                     log.warning(
                         "ignoring joint limits of %s from %s: %s",

@@ -258,17 +258,14 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
             SERVICE,
             instance,
             robots=tuple(robots),
-            details={
-                "scene": args.scene,
-                "out": str(out),
-                # the servo clamps its commands to these, as the in-process loop does
-                "joint_limits": {
-                    rid: {
-                        "q_min": [float(v) for v in config.geometry.lower],
-                        "q_max": [float(v) for v in config.geometry.upper],
-                    }
-                    for rid in robots
-                },
+            details={"scene": args.scene, "out": str(out)},
+            # the servo clamps its commands to these, as the in-process loop does
+            joint_limits={
+                rid: (
+                    tuple(float(v) for v in config.geometry.lower),
+                    tuple(float(v) for v in config.geometry.upper),
+                )
+                for rid in robots
             },
         ),
     )
