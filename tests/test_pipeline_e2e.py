@@ -36,14 +36,16 @@ from services.bus import keys
 from services.bus.messages import Constraints, MaskFrame
 from services.bus.runtime import FifoSubscriber, LivelinessWatcher
 from services.bus.session import BusSettings, open_session
+from services.launcher.demo import find_scene
 from services.launcher.supervisor import ProcessSpec, Supervisor, port_open
 from services.segmenter.inference import default_model_dir
 
 pytestmark = pytest.mark.timeout(120)
 
 PY = sys.executable
-SCENE = "seed:5"  # a yellow lemon, a green marker and a yellow banana
+SCENE = find_scene()  # the demo's: the first seed scene whose start view shows a yellow banana
 PROMPT = "grasp the yellow banana"
+ROBOTS = 3  # robot i on seed:S+i: the in-process comparison runs on a few scenes
 TERMINAL = ("succeeded", "failed", "cancelled")
 
 
@@ -89,6 +91,7 @@ class Stack:
             time.sleep(0.1)
 
     def post(self, prompt: str = PROMPT, **kw: Any) -> str:
+        kw.setdefault("robot", "robot-0")
         code, task = http("POST", f"{self.base}/v1/tasks", {"prompt": prompt, **kw})
         assert code == 202, task
         return str(task["id"])
@@ -98,7 +101,11 @@ class Stack:
 
 
 def start_stack(
-    tmp: Path, segmenters: list[list[str]], names: list[str], timeout: float = 90.0
+    tmp: Path,
+    segmenters: list[list[str]],
+    names: list[str],
+    timeout: float = 90.0,
+    robots: int = 1,
 ) -> Stack:
     port, gport = free_port(), free_port()
     bus = ["--mode", "client", "--connect", f"tcp/127.0.0.1:{port}", "--no-multicast"]
@@ -141,6 +148,7 @@ def start_stack(
         )
     )  # noqa: E501
     sim = [PY, "-m", "services.sim", "--instance", "sim-0", "--scene", SCENE, "--out", str(tmp)]
+    sim += ["--robots", str(robots)]
     sup.start(ProcessSpec("sim", [*sim, "--no-video", *bus], ready=live("sim", "sim-0")))
     (tmp / "api-keys").write_text(f"# test key\n{API_KEY}\n")
     gw = [
@@ -193,8 +201,8 @@ def stop_stack(stack: Stack) -> None:
     assert not killed, f"unclean exits {killed}\n{stack.tail()}"
 
 
-def report(stack: Stack, tid: str) -> dict[str, Any]:
-    path = stack.out / "robot-0" / tid / "report.json"
+def report(stack: Stack, tid: str, robot: str = "robot-0") -> dict[str, Any]:
+    path = stack.out / robot / tid / "report.json"
     deadline = time.monotonic() + 10
     while not path.is_file():
         assert time.monotonic() < deadline, f"no sim report at {path}\n{stack.tail()}"
@@ -207,8 +215,9 @@ def assert_grasped_the_banana(stack: Stack, tid: str) -> None:
     assert task["state"] == "succeeded", f"{task}\n{stack.tail()}"
     assert "banana" in task["reason"]
     rep = report(stack, tid)
-    assert rep["success"], rep
-    assert rep["target"]["kind"] == "banana" and rep["held"].startswith("banana-")
+    assert rep["success"] and rep["correct"] is True, rep
+    assert rep["referent"].startswith("banana-") and rep["grasped"] == rep["referent"]
+    assert task["correct"] is True and task["grasped"] == rep["grasped"]
     _, robots = http("GET", f"{stack.base}/v1/robots")
     assert robots[0]["joints"]["grasped"].startswith("banana-")
     assert len(task["history"]) >= 5
@@ -220,9 +229,29 @@ def assert_grasped_the_banana(stack: Stack, tid: str) -> None:
 @pytest.fixture(scope="module")
 def oracle_stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
     tmp = tmp_path_factory.mktemp("oracle")
-    stack = start_stack(tmp, [["--oracle"], ["--oracle"]], ["seg-a", "seg-b"])
+    stack = start_stack(tmp, [["--oracle"], ["--oracle"]], ["seg-a", "seg-b"], robots=ROBOTS)
     yield stack
     stop_stack(stack)
+
+
+def test_the_bus_runs_what_the_in_process_harness_runs_on_a_few_scenes(oracle_stack: Stack) -> None:
+    """Algorithm 1 exists once: the same scene and prompt give the same grasp over the bus (five
+    processes, wall clock) as in ``sim run`` (one process, simulated time)."""
+    from services.sim.batch import grasp_case
+    from services.sim.loop import LoopConfig, OracleSegmenter, run_grasp
+
+    seed0 = int(SCENE.split(":")[1])
+    for i in range(ROBOTS):
+        case = grasp_case(seed0 + i)
+        prompt = PROMPT if i == 0 else case.prompt()
+        ref = run_grasp(case.scene, OracleSegmenter(), LoopConfig(), prompt=prompt)
+        robot = f"robot-{i}"
+        tid = oracle_stack.post(prompt, robot=robot, constraints=["p2p", "par"], grasp=True)
+        task = oracle_stack.wait_task(tid, 90)
+        rep = report(oracle_stack, tid, robot)
+        assert (rep["grasped"], rep["correct"]) == (ref.verdict.grasped, ref.correct), rep
+        assert task["state"] == ("succeeded" if ref.success else "failed"), task
+        assert rep["steps"] == ref.steps, (rep["steps"], ref.steps, prompt, oracle_stack.tail())
 
 
 def test_oracle_pipeline_grasps_the_target_through_the_gateway(oracle_stack: Stack) -> None:

@@ -1,7 +1,8 @@
 """``python -m services.launcher.demo`` (what ``make demo`` runs): the whole system on this
 machine, driven through its REST API with a plain HTTP client.
 
-1. picks the first grasp scene (``seed:0``, ``seed:1``, ...) that holds a yellow banana;
+1. picks the first grasp scene (``seed:0``, ``seed:1``, ...) whose start view shows a yellow
+   banana;
 2. starts ``promptservo up`` in the background (own process group; its log goes to
    ``OUT/up.log``), which writes a fresh gateway API key to ``OUT/gateway-api-key``, and waits
    until the gateway, asked with that key, reports every service live;
@@ -45,14 +46,22 @@ class DemoError(RuntimeError):
 
 
 def find_scene(kind: str = "banana", colour: str = "yellow", tries: int = 60) -> str:
-    """The first ``seed:S`` grasp scene with exactly one ``colour kind`` among its objects."""
-    from services.sim.scenes import sample_grasp_scene
+    """The first ``seed:S`` grasp scene whose start view shows exactly one ``colour kind``
+    (the prompt then has one referent, and the robot can see it from where it starts)."""
+    from services.sim.arm import ArmGeometry, forward_kinematics
+    from services.sim.camera_rig import EyeInHandCamera
+    from services.sim.scenes import sample_grasp_scene, visible_ids
 
+    geom, cam = ArmGeometry(), EyeInHandCamera()
     for seed in range(tries):
-        objs = sample_grasp_scene(seed).scene.objects
-        if [o.colour for o in objs if o.kind == kind] == [colour]:
+        gs = sample_grasp_scene(seed, geom)
+        seen = set(visible_ids(gs.scene, forward_kinematics(geom, list(gs.q0 or ())), cam))
+        objs = gs.scene.objects
+        if [o.colour for o in objs if o.kind == kind] == [colour] and any(
+            o.kind == kind and o.id in seen for o in objs
+        ):
             return f"seed:{seed}"
-    raise DemoError(f"no grasp scene among seeds 0..{tries - 1} holds a {colour} {kind}")
+    raise DemoError(f"no grasp scene among seeds 0..{tries - 1} shows a {colour} {kind}")
 
 
 def _free_port() -> int:
@@ -236,6 +245,9 @@ def run_demo(args: argparse.Namespace) -> int:
         print(f"demo: outcome: {task['state']} after {task['step']} steps: {task['reason']}")
         if report is not None:
             verdict = "success" if report.get("success") else f"failure ({report.get('failure')})"
+            verdict += {True: ", the object the prompt meant", False: ", the WRONG object"}.get(
+                report.get("correct"), ", whether it is what the prompt meant is unknown"
+            )
             print(f"demo: simulator's verdict: {verdict}: {report.get('reason')}")
             for name, path in report.get("files", {}).items():
                 print(f"demo: {name}: {path}")

@@ -86,7 +86,10 @@ OBJECT_GAP = 0.05
 """Minimum gap (m) between seed-scene objects' outlines: a finger is 12 mm thick and the open
 fingers stand up to 34 mm beside a narrow target."""
 JOINT_MARGIN = 0.1
-"""Start and grasp poses keep this far (rad) from every joint limit."""
+"""Grasp poses keep this far (rad) from every joint limit."""
+VIEW_JOINT_MARGIN = 0.3
+"""Start views keep this far (rad) from every joint limit: the servo's path must not pin a
+joint on its way to the grasp."""
 
 
 class TargetError(SceneError):
@@ -266,8 +269,8 @@ def _size_for_gripper(
 
 VIEW_MARGIN_PX = 4.0
 """An object counts as in view when its whole outline is this far inside the image."""
-VIEW_BOX_U = (0.15, 0.85)
-VIEW_BOX_V = (0.1, 0.62)
+VIEW_BOX_U = (0.2, 0.8)
+VIEW_BOX_V = (0.2, 0.6)
 """Where (fractions of the image width and height) the centres of a seed scene's objects in
 view are drawn: above the grasp point at 4H/5, so the servo has the whole approach to make."""
 MIN_IN_VIEW = 3
@@ -307,7 +310,9 @@ def _random_view_pose(
     h = wrap_angle(_outward(geometry, x, y) + float(rng.uniform(-0.8, 0.8)))
     elbow = "up" if rng.random() < 0.5 else "down"
     q = _ik(geometry, (x, y, h), elbow)
-    return None if q is None else ((x, y, h), q, elbow)
+    if q is None or not _joint_margin_ok(geometry, q, VIEW_JOINT_MARGIN):
+        return None
+    return (x, y, h), q, elbow
 
 
 def _graspable_from(obj: SceneObject, geometry: ArmGeometry, heading: float, elbow: str) -> bool:
