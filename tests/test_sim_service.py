@@ -34,9 +34,10 @@ def test_frames_are_stamped_when_their_state_was_reached() -> None:
     robot.apply(JointCommand(robot="robot-0", frame_id=0, q_target=q + [0.05, 0.0, 0.0]))
     c = robot.camera_frame(2)
     assert c.stamp_ns > b.stamp_ns and not np.array_equal(c.image, b.image)
-    with pytest.raises(LookupError, match="vocabulary"):
-        robot.oracle_mask(2, "the laptop")
+    assert robot.oracle_mask(2, "the laptop").max() == 0  # unknown: nothing is the truth
     assert robot.oracle_mask(2, "the purple mug").max() == 0  # absent: an empty mask
+    with pytest.raises(LookupError, match="no longer cached"):
+        robot.oracle_mask(999, "the yellow lemon")
     assert robot.oracle_mask(2, "the yellow lemon").max() == 255
 
 

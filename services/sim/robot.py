@@ -313,7 +313,8 @@ class SimRobot:
     def oracle_mask(self, frame_id: int, prompt: str) -> NDArray[np.uint8]:
         """The true visible mask (0/255) of the prompt's referent in frame ``frame_id``: the
         active task's referent for its own prompt, else what the grammar resolves. An empty
-        mask when the referent is absent or out of view; ``LookupError`` when it is unknown."""
+        mask when the referent is absent, unknown or out of view (the truth of "nothing the
+        words single out" is nothing); ``LookupError`` when the frame is no longer cached."""
         cap = self.frames.get(frame_id)
         if cap is None:
             have = self.frames.ids()
@@ -321,8 +322,6 @@ class SimRobot:
             raise LookupError(f"{self.robot} frame {frame_id} is no longer cached (have {span})")
         run = self.run
         res = run.resolution if run is not None and run.prompt == prompt else self.resolve(prompt)
-        if res.status == "unknown":
-            raise LookupError(res.reason)
         mask = None if res.object_id is None else cap.view.object_masks.get(res.object_id)
         if mask is None:
             return np.zeros(cap.view.labels.shape, np.uint8)
