@@ -40,7 +40,6 @@ from services.gateway.models import (
     ErrorMessage,
     Health,
     RobotView,
-    ServicesView,
     Task,
     TaskCreate,
     TaskSummary,
@@ -50,6 +49,7 @@ from services.gateway.security import SecurityMiddleware, SecuritySettings, is_p
 from services.gateway.segment import router as segment_router
 from services.gateway.settings import GatewaySettings
 from services.gateway.store import TaskStore
+from services.gateway.supervision import SupervisedServicesView, supervisor_view
 
 __all__ = ["Gateway", "create_app", "router"]
 
@@ -123,13 +123,19 @@ class Gateway:
     def connected_robots(self) -> list[str]:
         return [r.id for r in self.robot_views() if r.connected]
 
-    def services_view(self) -> ServicesView:
+    def services_view(self) -> SupervisedServicesView:
         live = {
             name: list(instances) for name, instances in sorted(self.bus.live_services().items())
         }
         required = list(self.settings.required_services)
         missing = [name for name in required if not live.get(name)]
-        return ServicesView(services=live, required=required, missing=missing, ready=not missing)
+        return SupervisedServicesView(
+            services=live,
+            required=required,
+            missing=missing,
+            ready=not missing,
+            supervisor=supervisor_view(),
+        )
 
     def resolve_robot(self, requested: str | None) -> str:
         """The robot a new task goes to; 422 on ``robot`` when it cannot be decided."""
@@ -297,9 +303,15 @@ def list_robots(gateway: GatewayDep) -> list[RobotView]:
     return gateway.robot_views()
 
 
-@router.get("/v1/services", response_model=ServicesView, tags=["services"], summary="List services")
-def list_services(gateway: GatewayDep) -> ServicesView:
-    """Live instances by service, from their liveliness tokens."""
+@router.get(
+    "/v1/services",
+    response_model=SupervisedServicesView,
+    tags=["services"],
+    summary="List services",
+)
+def list_services(gateway: GatewayDep) -> SupervisedServicesView:
+    """Live instances by service, from their liveliness tokens; under `promptservo up`, also
+    each process it runs, with its restarts and last exit."""
     return gateway.services_view()
 
 

@@ -1,11 +1,19 @@
 """Process supervision for ``promptservo up``: start services as separate OS processes, stream
-their logs with a ``[name]`` prefix, wait until each is ready, and stop them all cleanly.
+their logs with a ``[name]`` prefix, wait until each is ready, restart the ones that die, and
+stop them all cleanly.
 
 Each child gets its own process group (``start_new_session``), so a Ctrl-C in the terminal
 reaches only the supervisor, which then stops the children in reverse start order: SIGTERM to
-each group, a grace period, SIGKILL for stragglers. Readiness is a probe per process (a
-callable: a TCP port that accepts, a liveliness token on the bus) checked until a deadline; a
-process that dies or does not become ready is reported by name with its last log lines.
+each group, a grace period, SIGKILL for stragglers. On Linux each child is also started through
+:mod:`services.launcher.deathsig`, so the kernel kills it when the supervisor dies, even by
+SIGKILL: no orphans. Readiness is a probe per process (a callable: a TCP port that accepts, a
+liveliness token on the bus) checked until a deadline; a process that dies or does not become
+ready at start-up is reported by name with its last log lines.
+
+Once everything is up, :meth:`Supervisor.supervise` restarts a child that exits, after a
+backoff that doubles with each quick death (:class:`RestartPolicy`), and reports every exit,
+restart and recovery in the log and to a callback (``up`` writes them to a status file that the
+gateway serves in ``GET /v1/services``). The stack never stops because one child died.
 
 Only the standard library; the bus-specific probes are passed in by the caller.
 """
@@ -22,15 +30,20 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from typing import IO, TextIO
 
 __all__ = [
+    "ChildStatus",
     "ProcessSpec",
+    "RestartPolicy",
     "StartupError",
     "Supervisor",
     "port_open",
 ]
+
+_DEATHSIG = str(Path(__file__).with_name("deathsig.py"))
 
 Probe = Callable[[], bool]
 
@@ -60,6 +73,45 @@ class ProcessSpec:
     cwd: str | None = None
 
 
+@dataclass(frozen=True)
+class RestartPolicy:
+    """How soon a dead child is started again: ``initial_s``, times ``factor`` for each death
+    in a row that came within ``stable_s`` of its start, at most ``max_s``."""
+
+    initial_s: float = 0.5
+    factor: float = 2.0
+    max_s: float = 10.0
+    stable_s: float = 30.0
+    """A child that ran at least this long starts again after ``initial_s``."""
+
+    def __post_init__(self) -> None:
+        if not (0 < self.initial_s <= self.max_s) or self.factor < 1 or self.stable_s <= 0:
+            raise ValueError(f"bad restart policy {self}")
+
+    def delay(self, quick_deaths: int) -> float:
+        """Seconds to wait before the next start after ``quick_deaths`` (>= 1) deaths in a row."""
+        return min(self.max_s, self.initial_s * self.factor ** max(0, quick_deaths - 1))
+
+
+@dataclass(frozen=True)
+class ChildStatus:
+    """What the supervisor knows of one child, for logs and ``GET /v1/services``."""
+
+    name: str
+    pid: int
+    state: str
+    """``running`` (started, not yet ready), ``live`` (ready), ``restarting`` (dead, waiting
+    for its backoff), ``stopped``."""
+    restarts: int
+    started_ns: int
+    last_exit_code: int | None
+    last_exit_ns: int | None
+    next_start_in_s: float | None
+
+    def to_json(self) -> dict[str, object]:
+        return asdict(self)
+
+
 @dataclass
 class _Child:
     spec: ProcessSpec
@@ -67,6 +119,15 @@ class _Child:
     tail: deque[str]
     pump: threading.Thread
     ready: bool = False
+    started_mono: float = field(default_factory=time.monotonic)
+    started_ns: int = field(default_factory=time.time_ns)
+    restarts: int = 0
+    quick_deaths: int = 0
+    last_exit_code: int | None = None
+    last_exit_ns: int | None = None
+    restart_at: float | None = None
+    """Monotonic time of the pending restart (None: running, or not to be restarted)."""
+    stopped: bool = False
 
 
 class Supervisor:
@@ -78,10 +139,13 @@ class Supervisor:
         *,
         tail_lines: int = 30,
         grace_s: float = 5.0,
+        deathsig: bool | None = None,
     ) -> None:
         self._sink = sink if sink is not None else sys.stdout
         self._tail_lines = tail_lines
         self.grace_s = grace_s
+        self.deathsig = sys.platform.startswith("linux") if deathsig is None else deathsig
+        """Start children through :mod:`services.launcher.deathsig` (Linux)."""
         self._children: list[_Child] = []
         self._lock = threading.Lock()
 
@@ -123,12 +187,22 @@ class Supervisor:
         """Start one child in its own process group, its output pumped to the sink."""
         if spec.name in self.names:
             raise ValueError(f"a child named {spec.name!r} is already started")
+        tail: deque[str] = deque(maxlen=self._tail_lines)
+        proc, pump = self._spawn(spec, tail)
+        self._children.append(_Child(spec, proc, tail, pump))
+
+    def _spawn(
+        self, spec: ProcessSpec, tail: deque[str]
+    ) -> tuple[subprocess.Popen[bytes], threading.Thread]:
         env = dict(os.environ)
         env.update(spec.env)
         env.setdefault("PYTHONUNBUFFERED", "1")
+        argv = list(spec.argv)
+        if self.deathsig:
+            argv = [sys.executable, _DEATHSIG, str(os.getpid()), *argv]
         try:
             proc = subprocess.Popen(
-                list(spec.argv),
+                argv,
                 stdin=subprocess.DEVNULL,
                 stdout=subprocess.PIPE,
                 stderr=subprocess.STDOUT,
@@ -138,14 +212,13 @@ class Supervisor:
             )
         except OSError as exc:
             raise StartupError(f"cannot start {spec.name} ({' '.join(spec.argv)}): {exc}") from None
-        tail: deque[str] = deque(maxlen=self._tail_lines)
         assert proc.stdout is not None
         pump = threading.Thread(
             target=self._pump, args=(spec.name, proc.stdout, tail), name=f"log:{spec.name}"
         )
         pump.daemon = True
         pump.start()
-        self._children.append(_Child(spec, proc, tail, pump))
+        return proc, pump
 
     def _failure(self, child: _Child, what: str) -> StartupError:
         time.sleep(0.1)  # let the pump catch the last lines
@@ -197,10 +270,102 @@ class Supervisor:
                 return gone[0]
         return None
 
+    def statuses(self) -> list[ChildStatus]:
+        """Every child's state, restarts and last exit, in start order."""
+        now = time.monotonic()
+        out = []
+        for c in self._children:
+            code = c.proc.poll()
+            if c.stopped:
+                state = "stopped"
+            elif code is not None or c.restart_at is not None:
+                state = "restarting"
+            else:
+                state = "live" if c.ready else "running"
+            wait = None if c.restart_at is None else round(max(0.0, c.restart_at - now), 3)
+            out.append(
+                ChildStatus(
+                    name=c.spec.name,
+                    pid=c.proc.pid,
+                    state=state,
+                    restarts=c.restarts,
+                    started_ns=c.started_ns,
+                    last_exit_code=c.last_exit_code,
+                    last_exit_ns=c.last_exit_ns,
+                    next_start_in_s=wait,
+                )
+            )
+        return out
+
+    def supervise(
+        self,
+        stop: threading.Event,
+        policy: RestartPolicy | None = None,
+        *,
+        on_change: Callable[[list[ChildStatus]], object] | None = None,
+        poll_s: float = 0.05,
+    ) -> None:
+        """Until ``stop`` is set: restart each child that exits (after the policy's backoff),
+        log its exit, restart and recovery, and call ``on_change`` with :meth:`statuses` after
+        each. Call it from the thread that started the children (see :mod:`.deathsig`)."""
+        policy = policy if policy is not None else RestartPolicy()
+        if on_change is not None:
+            on_change(self.statuses())
+        while not stop.wait(poll_s):
+            changed = False
+            now = time.monotonic()
+            for c in self._children:
+                if c.stopped:
+                    continue
+                code = c.proc.poll()
+                if code is not None and c.restart_at is None:
+                    ran = now - c.started_mono
+                    c.quick_deaths = c.quick_deaths + 1 if ran < policy.stable_s else 1
+                    c.last_exit_code, c.last_exit_ns = int(code), time.time_ns()
+                    wait = policy.delay(c.quick_deaths)
+                    c.restart_at = now + wait
+                    c.ready = False
+                    self.emit(
+                        "up",
+                        f"{c.spec.name} (pid {c.proc.pid}) exited with status {code} after "
+                        f"{ran:.1f} s; restart #{c.restarts + 1} in {wait:g} s",
+                    )
+                    changed = True
+                elif c.restart_at is not None and now >= c.restart_at:
+                    c.pump.join(1.0)
+                    try:
+                        c.proc, c.pump = self._spawn(c.spec, c.tail)
+                    except StartupError as exc:
+                        c.quick_deaths += 1
+                        c.restart_at = now + policy.delay(c.quick_deaths)
+                        self.emit("up", f"{exc}; trying again")
+                        continue
+                    c.restart_at = None
+                    c.restarts += 1
+                    c.started_mono, c.started_ns = time.monotonic(), time.time_ns()
+                    self.emit(
+                        "up", f"restarted {c.spec.name} (restart #{c.restarts}, pid {c.proc.pid})"
+                    )
+                    changed = True
+                elif code is None and not c.ready:
+                    c.ready = c.spec.ready is None or bool(c.spec.ready())
+                    if c.ready:
+                        took = time.monotonic() - c.started_mono
+                        self.emit("up", f"{c.spec.name} is live again ({took:.1f} s after start)")
+                        changed = True
+            if changed and on_change is not None:
+                try:
+                    on_change(self.statuses())
+                except Exception as exc:  # a status sink must not stop the supervision
+                    self.emit("up", f"could not report the process states: {exc}")
+
     def stop(self, grace_s: float | None = None) -> dict[str, int]:
         """SIGTERM every child's group (last started first), wait up to ``grace_s``, SIGKILL
         the stragglers; returns each child's exit status (negative: killed by that signal)."""
         grace = self.grace_s if grace_s is None else grace_s
+        for c in self._children:
+            c.stopped = True
+            c.restart_at = None
         for c in reversed(self._children):
             if c.proc.poll() is None:
                 _signal_group(c.proc, signal.SIGTERM)

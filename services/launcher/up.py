@@ -6,30 +6,58 @@ hosts works here). A service is ready when its liveliness token
 ``promptservo/alive/<service>/<instance>`` is seen (instance ids are given explicitly, so the
 right process is checked); the gateway also when its HTTP port accepts. The first child that
 exits early or is not ready in time is named, with its last log lines. Then the supervisor
-streams their prefixed logs until Ctrl-C / SIGTERM or a child dies, and stops them all.
+streams their prefixed logs until Ctrl-C / SIGTERM, restarting any child that dies (with a
+backoff; :meth:`~services.launcher.supervisor.Supervisor.supervise`), and at the end stops them
+all. Each child's state, restart count and last exit go to ``OUT/supervisor.json``, which the
+gateway serves in ``GET /v1/services``. Children die with ``up``, even on SIGKILL.
+
+The bus is closed (unless ``--insecure-bus``): ``up`` writes fresh per-service passwords and
+the router's access control to ``OUT/bus`` (:mod:`services.launcher.buslock`), so a process on
+this machine without a service's password cannot join the bus, and each service may only
+publish its own topics.
 
 The gateway is never started open by accident: unless ``--no-auth`` or ``--api-keys-file`` is
-given, ``up`` writes a fresh random API key to ``OUT/gateway-api-key`` (mode 0600) and starts
-the gateway with it; the demo client reads it from there. Its tasks go to ``--gateway-db``
-(default: the gateway's own default, ``runs/gateway.sqlite3``).
+given, ``up`` uses the API key in ``OUT/gateway-api-key``, writing a fresh random one (mode
+0600) when there is none; the demo client reads it from there. Its tasks go to
+``--gateway-db`` (default ``OUT/gateway.sqlite3``).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import sys
 import threading
 from collections.abc import Callable
 from pathlib import Path
 
-from services.launcher.supervisor import ProcessSpec, StartupError, Supervisor, port_open
+from services.bus.supervision import ENV_SUPERVISOR_STATUS, write_status
+from services.launcher.buslock import BusFiles, write_bus_files
+from services.launcher.supervisor import (
+    ChildStatus,
+    ProcessSpec,
+    StartupError,
+    Supervisor,
+    port_open,
+)
 
-__all__ = ["API_KEY_FILE", "add_arguments", "build_specs", "gateway_key_file", "run_up"]
+__all__ = [
+    "API_KEY_FILE",
+    "STATUS_FILE",
+    "add_arguments",
+    "build_specs",
+    "ensure_key",
+    "gateway_key_file",
+    "run_up",
+]
 
 LOOPBACK = "127.0.0.1"
 API_KEY_FILE = "gateway-api-key"
 """Name of the generated key file in ``--out``."""
+STATUS_FILE = "supervisor.json"
+"""Name of the process status file in ``--out`` (read by the gateway)."""
+DB_FILE = "gateway.sqlite3"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -74,7 +102,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--gateway-db",
         default=None,
         metavar="PATH",
-        help="the gateway's task database (default: its own, runs/gateway.sqlite3)",
+        help=f"the gateway's task database (default: OUT/{DB_FILE})",
+    )
+    p.add_argument(
+        "--rate-limit",
+        default=None,
+        metavar="N/s",
+        help="the gateway's per-key request rate (N/s, N/min, N/h; 0: off; default: its own)",
+    )
+    p.add_argument(
+        "--insecure-bus",
+        action="store_true",
+        help="leave the local bus open: no passwords, no access control (any local process "
+        "can then command the robots)",
     )
     p.add_argument(
         "--startup-timeout",
@@ -85,8 +125,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
 
 
-def _bus_flags(port: int) -> list[str]:
+def _bus_flags(port: int, config: Path | None = None) -> list[str]:
     return [
+        *(["--zenoh-config", str(config)] if config is not None else []),
         "--mode",
         "client",
         "--connect",
@@ -104,6 +145,21 @@ LiveProbe = Callable[[str, str], bool]
 def gateway_key_file(args: argparse.Namespace) -> Path:
     """Where the gateway's keys are: ``--api-keys-file``, else the generated ``OUT`` file."""
     return Path(args.api_keys_file) if args.api_keys_file else Path(args.out) / API_KEY_FILE
+
+
+def ensure_key(path: Path) -> tuple[str, bool]:
+    """The API key in ``path`` when it holds a usable one, else a fresh one written there;
+    ``(key, reused)``. A key file others may read is not reused (it is replaced)."""
+    from services.gateway.security import SecurityConfigError, load_key_file
+
+    try:
+        private = path.is_file() and (path.stat().st_mode & 0o077) == 0
+        found = load_key_file(path) if private else []
+    except (OSError, SecurityConfigError):
+        found = []
+    if found:
+        return found[-1], True
+    return write_new_key(path), False
 
 
 def write_new_key(path: Path) -> str:
@@ -129,18 +185,34 @@ def _gateway_auth_flags(args: argparse.Namespace) -> list[str]:
 
 
 def build_specs(
-    args: argparse.Namespace, live: LiveProbe, python: str = sys.executable
+    args: argparse.Namespace,
+    live: LiveProbe,
+    python: str = sys.executable,
+    bus_files: BusFiles | None = None,
 ) -> list[ProcessSpec]:
-    """The children of ``up``, router first; ``live`` answers their liveliness probes."""
+    """The children of ``up``, router first; ``live`` answers their liveliness probes;
+    ``bus_files``: the closed bus's configs (None: an open bus)."""
     port = int(args.port)
-    bus = _bus_flags(port)
+
+    def flags(identity: str) -> list[str]:
+        return _bus_flags(port, None if bus_files is None else bus_files.client(identity))
+
     m = [python, "-m"]
+    router_cfg = [] if bus_files is None else ["--zenoh-config", str(bus_files.router)]
     specs = [
         ProcessSpec(
             "router",
-            [*m, "services", "router", "--listen", f"tcp/{LOOPBACK}:{port}", "--no-multicast"],
+            [
+                *m,
+                "services",
+                "router",
+                "--listen",
+                f"tcp/{LOOPBACK}:{port}",
+                "--no-multicast",
+                *router_cfg,
+            ],
             ready=lambda: port_open(LOOPBACK, port),
-        )
+        )  # fmt: skip
     ]
 
     def probe(service: str, instance: str) -> Callable[[], bool]:
@@ -148,7 +220,8 @@ def build_specs(
 
     for i in range(int(args.segmenters)):
         inst = f"segmenter-{i}"
-        argv = [*m, "services.segmenter", "--instance", inst, "--device", args.device, *bus]
+        argv = [*m, "services.segmenter", "--instance", inst, "--device", args.device]
+        argv += flags("segmenter")
         if args.oracle:
             argv.append("--oracle")
         elif args.checkpoint:
@@ -158,14 +231,14 @@ def build_specs(
     specs.append(
         ProcessSpec(
             "composer",
-            [*m, "services.composer", "--instance", "composer-0", *bus],
+            [*m, "services.composer", "--instance", "composer-0", *flags("composer")],
             ready=probe("composer", "composer-0"),
         )
     )
     specs.append(
         ProcessSpec(
             "servo",
-            [*m, "services.servo", "--instance", "servo-0", *bus],
+            [*m, "services.servo", "--instance", "servo-0", *flags("servo")],
             ready=probe("servo", "servo-0"),
         )
     )
@@ -185,7 +258,7 @@ def build_specs(
                 str(args.rate),
                 "--out",
                 str(Path(args.out)),
-                *bus,
+                *flags("sim"),
             ],
             ready=probe("sim", "sim-0"),
         )
@@ -209,9 +282,12 @@ def build_specs(
                     "--log-level",
                     args.gateway_log_level,
                     *_gateway_auth_flags(args),
-                    *(["--db", args.gateway_db] if args.gateway_db else []),
-                    *bus,
+                    "--db",
+                    str(args.gateway_db or Path(args.out) / DB_FILE),
+                    *(["--rate-limit", args.rate_limit] if args.rate_limit is not None else []),
+                    *flags("gateway"),
                 ],
+                env={ENV_SUPERVISOR_STATUS: str((Path(args.out) / STATUS_FILE).resolve())},
                 ready=lambda: port_open(host, gport) and gw_live(),
             )
         )
@@ -238,13 +314,22 @@ def run_up(args: argparse.Namespace, stop: threading.Event | None = None) -> int
         else:
             path = gateway_key_file(args)
             try:
-                write_new_key(path)
+                _, reused = ensure_key(path)
             except OSError as exc:
                 print(f"promptservo up: cannot write the API key to {path}: {exc}", file=sys.stderr)
                 return 2
             key_note = (
-                f'; gateway API key in {path} (curl -H "Authorization: Bearer $(tail -n1 {path})")'
+                f"; gateway API key in {path} ({'kept from an earlier start' if reused else 'new'}"
+                f'; curl -H "Authorization: Bearer $(tail -n1 {path})")'
             )
+    endpoint = f"tcp/{LOOPBACK}:{args.port}"
+    bus_files: BusFiles | None = None
+    if not args.insecure_bus:
+        try:
+            bus_files = write_bus_files(Path(args.out), endpoint, endpoint)
+        except OSError as exc:
+            print(f"promptservo up: cannot write the bus credentials: {exc}", file=sys.stderr)
+            return 2
     flag: ShutdownFlag | threading.Event = stop if stop is not None else install_signal_handlers()
     sup = Supervisor()
     watchers: dict[str, LivelinessWatcher] = {}
@@ -258,17 +343,29 @@ def run_up(args: argparse.Namespace, stop: threading.Event | None = None) -> int
             w = watchers[service] = LivelinessWatcher(session, service)
         return instance in w.instances
 
-    specs = build_specs(args, live)
+    specs = build_specs(args, live, bus_files=bus_files)
+    status_path = Path(args.out) / STATUS_FILE
+
+    def report(states: list[ChildStatus]) -> None:
+        write_status(status_path, states, bus="open" if bus_files is None else "closed")
+
     code = 0
     try:
         router, rest = specs[0], specs[1:]
+        if bus_files is None:
+            sup.emit("up", "the bus is OPEN (--insecure-bus): any local process can command the "
+                     "robots and start tasks")  # fmt: skip
+        else:
+            sup.emit("up", f"the bus is closed: per-service passwords and access control in "
+                     f"{bus_files.folder}")  # fmt: skip
         sup.start(router)
         sup.wait_ready(min(30.0, args.startup_timeout), ["router"], stop=flag)  # type: ignore[arg-type]
         settings = BusSettings(
             mode="client",
-            connect=(f"tcp/{LOOPBACK}:{args.port}",),
+            connect=(endpoint,),
             multicast=False,
             connect_wait_s=10.0,
+            config_file=None if bus_files is None else str(bus_files.client("launcher")),
         )
         session = open_session(settings)
         for spec in rest:
@@ -280,11 +377,7 @@ def run_up(args: argparse.Namespace, stop: threading.Event | None = None) -> int
             else ""
         )
         sup.emit("up", f"all {len(specs)} processes are live{where}; Ctrl-C stops them")
-        gone = sup.watch(flag)  # type: ignore[arg-type]
-        if gone is not None:
-            name, status = gone
-            sup.emit("up", f"{name} exited with status {status}: stopping everything")
-            code = 1
+        sup.supervise(flag, on_change=report)  # type: ignore[arg-type]
     except StartupError as exc:
         if flag.is_set():  # stopped (Ctrl-C, SIGTERM) while the services were coming up
             code = 0
@@ -301,4 +394,6 @@ def run_up(args: argparse.Namespace, stop: threading.Event | None = None) -> int
             session.close()
         statuses = sup.stop()
         sup.emit("up", "stopped: " + ", ".join(f"{k}={v}" for k, v in statuses.items()))
+        with contextlib.suppress(OSError):
+            report(sup.statuses())
     return code

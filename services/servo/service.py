@@ -213,13 +213,13 @@ class _Shell:
 
     def learn_limits(self, robot: str) -> None:
         """Joint limits of ``robot`` from the ServiceInfo of the robot's driver (the sim serves
-        them), so commands are clamped and pinned joints left out as in the in-process loop.
+        them; only the sim's keys are asked, so no other identity can answer for it), so commands are clamped and pinned joints left out as in the in-process loop.
         Asked once per robot, at its first task; without an answer the controller runs
         unclamped (the robot clips targets itself)."""
         if robot in self.limits_known:
             return
         self.limits_known.add(robot)
-        for info in query_info(self.session, None, timeout=0.5):  # type: ignore[arg-type]
+        for info in query_info(self.session, "sim", timeout=0.5):  # type: ignore[arg-type]
             lim = info.details.get("joint_limits", {}).get(robot)
             if isinstance(lim, dict) and "q_min" in lim and "q_max" in lim:
                 try:
