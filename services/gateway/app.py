@@ -96,7 +96,7 @@ class Gateway:
     def sweep(self) -> list[TaskRecord]:
         """Apply the task timeouts; a task the gateway fails is also cancelled on the bus, in
         case its servo got it late or is only slow to report."""
-        ended = self.registry.expire()
+        ended = self.registry.expire(servo_live=self.servo_live())
         for record in ended:
             log.warning(
                 "task %s on %s %s: %s",
@@ -109,6 +109,11 @@ class Gateway:
             if record.state == "failed":
                 self.bus.send_task(record.to_spec("cancel"))
         return ended
+
+    def servo_live(self) -> bool | None:
+        """Whether a servo liveliness token is seen (None: the bus does not watch servos)."""
+        live = self.bus.live_services()
+        return bool(live["servo"]) if "servo" in live else None
 
     def robot_views(self) -> list[RobotView]:
         now = self.clock()

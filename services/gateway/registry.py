@@ -10,13 +10,18 @@ Rules (the servo is the authority on a task's progress; the gateway only fills s
 * a task starts ``queued``; any TaskStatus for it counts as the servo's acknowledgement;
 * a non-terminal state may follow any other (a servo may go back from ``servoing`` to
   ``probing`` when it loses the target); ``succeeded``, ``failed`` and ``cancelled`` are final,
-  and statuses that arrive later are ignored;
+  and statuses that arrive later are ignored, with one exception: an end the *gateway* recorded
+  (a timeout, a vanished servo) is provisional, and the servo's own terminal status for a task
+  it ran replaces it (the servo knows how the task really ended: D7, a task that finished while
+  the gateway was down);
 * a status for an unknown task, or for the right task on the wrong robot, is ignored (counted);
 * history merges by step: rows of the new status replace stored rows from its first step on,
   so a servo may send its whole history each time or only the newest rows;
 * timeouts (:meth:`TaskRegistry.expire`): no acknowledgement within ``ack_timeout_s`` fails the
   task, silence from the servo for ``status_timeout_s`` fails an active task, and a cancel the
-  servo does not confirm within ``ack_timeout_s`` is recorded as cancelled.
+  servo does not confirm within ``ack_timeout_s`` is recorded as cancelled; with
+  ``servo_live=False`` for ``vanished_fail_s`` (no servo liveliness token), every acknowledged
+  active task fails, naming the vanished servo.
 
 Listeners (:meth:`TaskRegistry.add_listener`) see every new revision, for a persistent store
 or a live view.
@@ -211,6 +216,7 @@ class TaskRegistry:
         max_history: int = 5_000,
         clock: Callable[[], int] = time.time_ns,
         id_factory: Callable[[], str] = new_task_id,
+        vanished_fail_s: float = 1.0,
     ) -> None:
         self.ack_timeout_ns = int(ack_timeout_s * 1e9)
         self.status_timeout_ns = int(status_timeout_s * 1e9)
@@ -222,6 +228,10 @@ class TaskRegistry:
         self._tasks: dict[str, TaskRecord] = {}  # insertion order = creation order
         self._active: dict[str, str] = {}  # robot -> id of its active task
         self._listeners: list[Listener] = []
+        self._provisional: dict[str, None] = {}
+        """Tasks the gateway ended itself (bounded, oldest first): a servo may correct them."""
+        self._servo_gone_ns: int | None = None
+        self.vanished_fail_ns = int(vanished_fail_s * 1e9)
         self.ignored_statuses = 0
         """TaskStatus messages that matched no known active task (see the module rules)."""
 
@@ -314,6 +324,14 @@ class TaskRegistry:
         now = self._clock()
         with self._lock:
             record = self._tasks.get(status.task_id)
+            corrected = self._correct(record, status, now)
+            if corrected is not None:
+                listeners = list(self._listeners)
+        if corrected is not None:
+            self._notify(listeners, [corrected])
+            return corrected
+        with self._lock:
+            record = self._tasks.get(status.task_id)
             if record is None or record.robot != status.robot or record.terminal:
                 self.ignored_statuses += 1
                 why = (
@@ -344,6 +362,41 @@ class TaskRegistry:
             listeners = list(self._listeners)
         self._notify(listeners, [new])
         return new
+
+    def _correct(
+        self, record: TaskRecord | None, status: TaskStatus, now: int
+    ) -> TaskRecord | None:
+        """The servo's terminal status replacing an end the gateway recorded itself, when the
+        servo really ran the task (caller holds the lock); None when it does not apply."""
+        if (
+            record is None
+            or record.robot != status.robot
+            or not record.terminal
+            or not status.terminal
+            or record.id not in self._provisional
+            or (status.started_ns is None and status.state != "succeeded")
+        ):
+            return None
+        del self._provisional[record.id]
+        log.info("task %s: the servo reports %s, replacing the gateway's %s", record.id,
+                 status.state, record.state)  # fmt: skip
+        return self._replace(
+            record,
+            now,
+            state=status.state,
+            reason=f"{status.reason} (reported by the servo; the gateway had recorded: "
+            f"{record.reason})",
+            step=status.step,
+            history=_merge_history(record.history, status.history, self.max_history),
+            last_status_ns=now,
+            finished_ns=status.finished_ns or record.finished_ns or now,
+            started_ns=record.started_ns or status.started_ns,
+        )
+
+    def _mark_provisional(self, task_id: str) -> None:
+        self._provisional[task_id] = None
+        while len(self._provisional) > self.max_tasks:
+            self._provisional.pop(next(iter(self._provisional)))
 
     def request_cancel(self, task_id: str) -> CancelOutcome:
         """Ask for a task to stop (see :class:`CancelOutcome`); ``UnknownTaskError`` if none."""
@@ -406,9 +459,12 @@ class TaskRegistry:
                     )
                     changed.append(failed)
                     to_cancel.append(failed)
+                    self._mark_provisional(failed.id)
                 self._active[record.robot] = record.id
                 new = self._reconcile(record, now)
                 changed.append(new)
+                if new.terminal:
+                    self._mark_provisional(new.id)
                 if new.terminal or new.cancel_requested_ns is not None:
                     to_cancel.append(new)
             self._evict()
@@ -435,18 +491,36 @@ class TaskRegistry:
             note = "the gateway restarted; the cancel was sent again"
         return self._replace(record, now, reason=note, restored_ns=now, last_status_ns=None)
 
-    def expire(self) -> list[TaskRecord]:
+    def expire(self, servo_live: bool | None = None) -> list[TaskRecord]:
         """Apply the timeouts (module docstring); the tasks this ended, for the caller to tell
-        the servo (a servo that got the task late must not run it)."""
+        the servo (a servo that got the task late must not run it). ``servo_live``: whether
+        any servo liveliness token is seen now (None: not known, no liveliness rule)."""
         now = self._clock()
         ended: list[TaskRecord] = []
         with self._lock:
+            if servo_live is False:
+                self._servo_gone_ns = self._servo_gone_ns or now
+            elif servo_live:
+                self._servo_gone_ns = None
+            gone = self._servo_gone_ns
             for task_id in list(self._active.values()):
                 record = self._tasks[task_id]
                 reason = self._timeout_reason(record, now)
+                if (
+                    reason is None
+                    and gone is not None
+                    and now - gone >= self.vanished_fail_ns
+                    and record.acknowledged_ns is not None
+                ):
+                    reason = (
+                        f"no live servo for {(now - gone) / 1e9:.1f} s: its liveliness token "
+                        f"vanished while the task was {record.state} (the servo stopped or lost "
+                        "the bus)"
+                    )
                 if reason is None:
                     continue
                 state: TaskState = "cancelled" if record.cancel_requested_ns else "failed"
+                self._mark_provisional(record.id)
                 ended.append(
                     self._replace(record, now, state=state, reason=reason, finished_ns=now)
                 )

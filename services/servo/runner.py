@@ -18,7 +18,9 @@ the ones measured with that very frame (the sim gives a capture's camera frame a
 the same ``frame_id``), so error and angles always belong together.
 
 Watchdog: with no fresh constraints for ``stale_hold_s`` the arm is told to hold still; after
-``stale_fail_s`` the task fails, naming the services that feed it. The grasp sequence after
+``stale_fail_s`` the task fails, naming the services that feed it. Sooner than that, a service
+the task needs (segmenter, composer) whose last liveliness token vanished ``vanished_fail_s``
+ago fails it, with that reason (:meth:`TaskRunner.tick`'s ``missing``). The grasp sequence after
 convergence is lower, close, raise (on the planar sim, raising a held object carries it
 10 cm across the table: its stand-in for lifting), each confirmed by the robot's
 :class:`~services.bus.messages.JointState` (``gripper_lowered``, ``grasped``) or failed on a
@@ -54,10 +56,15 @@ NS: Final = 1_000_000_000
 class RunnerConfig:
     """Timing of the task lifecycle (seconds) and the settle test (radians, rad/s)."""
 
-    stale_hold_s: float = 1.0
-    """No fresh constraints for this long while servoing: hold the arm still."""
+    stale_hold_s: float = 0.15
+    """No fresh constraints for this long while servoing: hold the arm still. With the
+    watchdog's tick (0.05 s in the servo service) the hold goes out within 0.2 s of the last
+    fresh constraints; the lockstep pipeline delivers them every 45-120 ms on 2 CPU cores
+    (docs/reliability.md), and a hold that comes too early costs one frame, nothing more."""
     stale_fail_s: float = 15.0
     """No fresh constraints for this long: fail the task (segmenter or composer gone)."""
+    vanished_fail_s: float = 1.0
+    """A needed service with no live instance for this long fails the running task."""
     settle: bool = False
     """Wait, after each command, for a frame showing the arm settled (for robots that stream
     at their own rate). Off, the first frame captured after the command counts: right for the
@@ -277,12 +284,41 @@ class TaskRunner:
         out.extend(self._apply(task, cmd, js, now_ns, c))
         return out
 
-    def tick(self, now_ns: int) -> Outputs:
-        """The watchdog: call a few times a second."""
+    def recent_statuses(self, now_ns: int, within_s: float = 600.0) -> list[TaskStatus]:
+        """The status of the active task and of every task that ended within ``within_s``:
+        what a gateway that (re)appears needs to learn the true outcome of each."""
+        horizon = now_ns - int(within_s * NS)
+        return [
+            self._status(t)
+            for t in self._tasks.values()
+            if not t.terminal or (t.finished_ns is not None and t.finished_ns >= horizon)
+        ]
+
+    def tick(self, now_ns: int, missing: Mapping[str, int] | None = None) -> Outputs:
+        """The watchdog: call a few times a second. ``missing``: each needed service with no
+        live instance, and since when (ns)."""
         task = self._active
         out = Outputs()
         if task is None:
             return out
+        if missing and task.state in ("queued", "probing", "servoing"):
+            gone = {
+                name: (now_ns - since) / NS
+                for name, since in missing.items()
+                if now_ns - since >= self.config.vanished_fail_s * NS
+            }
+            if gone:
+                what = ", ".join(f"{n} (for {s:.1f} s)" for n, s in sorted(gone.items()))
+                self._end(
+                    task,
+                    "failed",
+                    f"no live {what}: its liveliness token vanished, so it stopped or lost the "
+                    "bus; the arm holds still",
+                    now_ns,
+                )
+                out.commands.append(self._hold_command(task))
+                out.statuses.append(self._status(task))
+                return out
         if task.state == "grasping":
             if now_ns - self._grasp_sent_ns > self.config.gripper_timeout_s * NS:
                 out.extend(self._grasp_timeout(task, now_ns))

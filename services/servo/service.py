@@ -12,6 +12,13 @@ Bus wiring only; the lifecycle (gating, watchdog, grasp sequence) is
 
 All messages are handled in one service thread in arrival order per subscriber; a watchdog tick
 runs every ``--tick`` seconds. One servo instance serves every robot.
+
+Liveliness: the servo watches the segmenter and composer tokens, and a running task fails
+``--vanished-fail`` seconds after the last instance of either vanished (rather than after
+``--stale-fail`` of silence). It also watches the gateway's: whenever a gateway instance
+appears (a restarted gateway, or a second one), the servo re-publishes the status of its active
+tasks and of those that ended in the last ten minutes, so the gateway records the true outcome
+of a task that finished while it was down.
 """
 
 from __future__ import annotations
@@ -41,6 +48,7 @@ from services.bus.observability import (
 )
 from services.bus.runtime import (
     FifoSubscriber,
+    LivelinessWatcher,
     MessagePublisher,
     ShutdownFlag,
     declare_liveliness,
@@ -59,6 +67,26 @@ __all__ = ["SERVICE", "ServoMetrics", "add_arguments", "main", "run", "serve"]
 
 SERVICE = "servo"
 log = logging.getLogger("promptservo.servo")
+
+NEEDED_SERVICES = ("segmenter", "composer")
+"""Services a running task needs; their liveliness is watched."""
+
+
+class MissingServices:
+    """Since when each needed service has had no live instance (pure; fed what the watchers
+    see at each tick)."""
+
+    def __init__(self) -> None:
+        self._since: dict[str, int] = {}
+
+    def update(self, live: dict[str, bool], now_ns: int) -> dict[str, int]:
+        """``{service: missing since (ns)}`` for every service in ``live`` that is not."""
+        for name, alive in live.items():
+            if alive:
+                self._since.pop(name, None)
+            else:
+                self._since.setdefault(name, now_ns)
+        return dict(self._since)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -97,7 +125,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="step only on frames showing the arm settled (robots streaming at their own rate)",
     )
 
-    parser.add_argument("--tick", type=float, default=0.1, help="watchdog period (0.1 s)")
+    parser.add_argument(
+        "--vanished-fail",
+        type=float,
+        default=RunnerConfig.vanished_fail_s,
+        metavar="S",
+        help="fail a running task when no segmenter or composer has been live this long "
+        "(%(default)s s)",
+    )
+    parser.add_argument("--tick", type=float, default=0.05, help="watchdog period (0.05 s)")
     parser.add_argument("--log-level", default="INFO", help="logging level (INFO)")
     add_bus_arguments(parser)
     add_observability_arguments(parser)
@@ -213,7 +249,8 @@ class _Shell:
 
     def learn_limits(self, robot: str) -> None:
         """Joint limits of ``robot`` from the ServiceInfo of the robot's driver (the sim serves
-        them; only the sim's keys are asked, so no other identity can answer for it), so commands are clamped and pinned joints left out as in the in-process loop.
+        them; only the sim's keys are asked, so no other identity can answer for it), so
+        commands are clamped and pinned joints left out as in the in-process loop.
         Asked once per robot, at its first task; without an answer the controller runs
         unclamped (the robot clips targets itself)."""
         if robot in self.limits_known:
@@ -279,6 +316,7 @@ def run(args: argparse.Namespace, stop: ShutdownFlag | threading.Event) -> int:
         stale_fail_s=args.stale_fail,
         gripper_timeout_s=args.gripper_timeout,
         settle=args.settle,
+        vanished_fail_s=args.vanished_fail,
     )
     controller = ControllerConfig(max_steps=args.max_steps)
     session = open_session(settings)
@@ -296,6 +334,18 @@ def run(args: argparse.Namespace, stop: ShutdownFlag | threading.Event) -> int:
         ),
     )
     token = declare_liveliness(session, SERVICE, instance)
+    needed = {name: LivelinessWatcher(session, name) for name in NEEDED_SERVICES}
+    missing = MissingServices()
+    gateways_before: list[frozenset[str]] = [frozenset()]
+    gateway_new = threading.Event()
+
+    def on_gateways(instances: frozenset[str]) -> None:
+        # a new token: a new gateway, or one that restarted with the same instance id
+        if instances - gateways_before[0]:
+            gateway_new.set()
+        gateways_before[0] = instances
+
+    gateways = LivelinessWatcher(session, "gateway", on_change=on_gateways)
     log.info("servo %s up (%s)", instance, settings.describe())
     next_tick = time.monotonic()
     exporter = None
@@ -319,11 +369,21 @@ def run(args: argparse.Namespace, stop: ShutdownFlag | threading.Event) -> int:
                 busy = True
                 metrics.constraints_in.labels(c.robot).inc()
                 shell.publish(c.robot, shell.runner(c.robot).on_constraints(c, time.time_ns()))
+            if gateway_new.is_set():
+                gateway_new.clear()
+                now = time.time_ns()
+                for robot, runner in list(shell.runners.items()):
+                    recent = runner.recent_statuses(now)
+                    if recent:
+                        log.info("%s: a gateway appeared; re-publishing %d task status(es)",
+                                 robot, len(recent), extra=log_ids(robot))  # fmt: skip
+                        shell.publish(robot, Outputs(statuses=recent))
             if time.monotonic() >= next_tick:
                 next_tick = time.monotonic() + args.tick
                 now = time.time_ns()
+                gone = missing.update({n: bool(w.instances) for n, w in needed.items()}, now)
                 for robot, runner in list(shell.runners.items()):
-                    out = runner.tick(now)
+                    out = runner.tick(now, gone)
                     metrics.on_tick(robot, out)
                     shell.publish(robot, out)
             if not busy:
@@ -333,6 +393,8 @@ def run(args: argparse.Namespace, stop: ShutdownFlag | threading.Event) -> int:
         if exporter is not None:
             exporter.close()
         token.undeclare()
+        for closable in (gateways, *needed.values()):
+            closable.close()
         for closable in (tasks, joints, constraints, info, *shell.pubs.values()):
             closable.close()
         session.close()

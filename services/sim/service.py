@@ -29,7 +29,6 @@ from pathlib import Path
 
 from services.bus import keys
 from services.bus.messages import (
-    TERMINAL_STATES,
     FrameCounter,
     JointCommand,
     MaskFrame,
@@ -270,6 +269,28 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
     next_due = dict.fromkeys(robots, 0)
     last_cmd: dict[str, int] = dict.fromkeys(robots, 0)
     seen_tasks: dict[str, None] = {}
+    ended: dict[str, None] = {}
+    """Tasks whose end (a terminal status or a cancel) the sim has seen, begun or not: a task
+    may end before the sim starts it (the sim can be busy closing the last task's video), and
+    its start, read later, must then not begin an episode that nothing would ever end."""
+
+    def remember(seen: dict[str, None], task_id: str, limit: int = 4096) -> None:
+        seen[task_id] = None
+        while len(seen) > limit:
+            seen.pop(next(iter(seen)))
+
+    def end_run(robot: SimRobot, why: str) -> None:
+        run = robot.run
+        assert run is not None
+        try:
+            with lock:
+                robot.finish(None)
+        except Exception:
+            log.exception("%s: closing the recording of task %s failed", robot.robot,
+                          run.task_id, extra=log_ids(robot.robot, run.task_id))  # fmt: skip
+            robot.run = None
+        log.info("%s: task %s ended without the servo's verdict: %s", robot.robot, run.task_id,
+                 why, extra=log_ids(robot.robot, run.task_id))  # fmt: skip
 
     def publish(rid: str, camera: bool) -> None:
         fid = counter()
@@ -295,14 +316,20 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
             while (spec := tasks.try_recv()) is not None:
                 busy = True
                 robot = robots.get(spec.robot)
-                if robot is None or spec.task_id in seen_tasks or spec.action != "start":
-                    continue  # duplicates (the gateway re-sends) and cancels change nothing
-                seen_tasks[spec.task_id] = None
-                if robot.run is not None and robot.run.state not in TERMINAL_STATES:
-                    log.info("%s: task %s while %s runs: left to the servo", spec.robot,
-                             spec.task_id, robot.run.task_id,
-                             extra=log_ids(spec.robot, spec.task_id))  # fmt: skip
+                if robot is None:
                     continue
+                if spec.action == "cancel":
+                    remember(ended, spec.task_id)
+                    if robot.run is not None and robot.run.task_id == spec.task_id:
+                        end_run(robot, f"task {spec.task_id} cancelled")
+                    continue
+                if spec.task_id in seen_tasks or spec.task_id in ended:
+                    continue  # a duplicate (the gateway re-sends), or a task already over
+                remember(seen_tasks, spec.task_id)
+                if robot.run is not None:
+                    # the gateway starts one task per robot at a time: a new one means the
+                    # old one is over, whether or not its end reached the sim
+                    end_run(robot, f"task {spec.task_id} supersedes it")
                 with lock:
                     note = robot.begin_task(
                         spec.task_id, spec.prompt, spec.grasp, tuple(spec.constraints)
@@ -344,6 +371,8 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
                 robot = robots.get(st.robot)
                 if robot is None:
                     continue
+                if st.terminal:  # even for a task not begun yet: its start must not begin it
+                    remember(ended, st.task_id)
                 try:
                     with lock:
                         report = robot.on_status(st)
