@@ -343,3 +343,80 @@ def test_outbox_gives_up(clock: Clock) -> None:
         sent += len(box.due())
         clock.advance(0.5)
     assert sent == 5 and len(box) == 0 and [s.task_id for s in box.abandoned] == ["a"]
+
+
+# ------------------------------------------------------------- liveliness and true outcomes
+
+
+def test_a_vanished_servo_fails_acknowledged_tasks_after_the_grace(
+    registry: TaskRegistry, clock: Clock
+) -> None:
+    running = make(registry, "arm-0")
+    queued = make(registry, "arm-1")
+    registry.apply_status(status(running, "servoing", step=3))
+    assert registry.expire(servo_live=True) == []
+    assert registry.expire(servo_live=False) == []  # gone since now
+    clock.advance(0.9)
+    assert registry.expire(servo_live=False) == []
+    clock.advance(0.2)
+    ended = registry.expire(servo_live=False)
+    assert [r.id for r in ended] == [running.id]
+    assert ended[0].state == "failed" and "no live servo for 1.1 s" in ended[0].reason
+    assert registry.get(queued.id).state == "queued"  # a new servo may still pick it up
+    # a servo that comes back resets the clock
+    registry.expire(servo_live=True)
+    clock.advance(0.5)
+    assert registry.expire(servo_live=None) == []
+
+
+def test_the_servos_true_outcome_replaces_an_end_the_gateway_recorded(
+    registry: TaskRegistry, clock: Clock
+) -> None:
+    """D7: the gateway gave up on a task (a timeout, a vanished servo) that the servo in fact
+    ran to its end: the servo's terminal status, however late, is the record."""
+    task = make(registry)
+    registry.apply_status(status(task, "servoing", step=3, started_ns=clock.t))
+    registry.expire(servo_live=False)
+    clock.advance(1.5)
+    (failed,) = registry.expire(servo_live=False)
+    assert failed.state == "failed"
+    late = registry.apply_status(
+        status(task, "succeeded", step=12, started_ns=clock.t - S, finished_ns=clock.t)
+    )
+    assert late is not None and late.state == "succeeded" and late.step == 12
+    assert "the gateway had recorded" in late.reason
+    # once corrected it is final like any other end
+    assert registry.apply_status(status(task, "failed", step=13, started_ns=clock.t)) is None
+
+
+def test_a_servo_that_never_ran_the_task_does_not_overwrite_the_gateways_end(
+    registry: TaskRegistry, clock: Clock
+) -> None:
+    """A restarted servo answers the gateway's cancel with "cancelled before the servo started
+    it": that is not how the task ended."""
+    task = make(registry)
+    registry.apply_status(status(task, "servoing", step=3, started_ns=clock.t))
+    registry.expire(servo_live=False)
+    clock.advance(1.5)
+    registry.expire(servo_live=False)
+    assert registry.apply_status(status(task, "cancelled")) is None
+    assert registry.get(task.id).state == "failed"
+
+
+def test_an_end_the_servo_reported_is_never_overwritten(registry: TaskRegistry) -> None:
+    task = make(registry)
+    registry.apply_status(status(task, "succeeded", step=9, started_ns=1))
+    assert registry.apply_status(status(task, "failed", step=10, started_ns=1)) is None
+    assert registry.get(task.id).state == "succeeded"
+
+
+def test_a_task_failed_at_restart_is_corrected_by_its_servo(clock: Clock) -> None:
+    """Restored while queued and unacknowledged: failed at once; if a servo ran it after all,
+    its terminal status is the record."""
+    first = TaskRegistry(clock=clock)
+    task = first.create(robot="arm-0", prompt="p", constraints=("p2p",), grasp=False)
+    second = TaskRegistry(clock=clock)
+    (cancel,) = second.restore([first.get(task.id)])
+    assert cancel.state == "failed"
+    got = second.apply_status(status(task, "succeeded", step=4, started_ns=clock.t))
+    assert got is not None and got.state == "succeeded"

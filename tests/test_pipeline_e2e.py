@@ -268,7 +268,9 @@ def test_killing_the_last_segmenter_fails_the_task_with_a_reason(oracle_stack: S
     finally:
         masks.close()
     assert task["state"] == "failed", task
-    assert "no constraints for robot robot-0" in task["reason"] and "segmenter" in task["reason"]
+    # the servo watches the segmenters' liveliness: the last one's token vanished, so the task
+    # fails after --vanished-fail (1 s), long before --stale-fail of silence
+    assert "no live segmenter" in task["reason"] and "vanished" in task["reason"], task
     reasons = [e.get("reason", "") for e in task.get("events", [])]
     assert any("holding the arm still" in r for r in reasons), reasons
 

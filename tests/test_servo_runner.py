@@ -306,3 +306,43 @@ def test_the_robots_grasp_verdict_decides_the_outcome() -> None:
         verdict_reason="carried apple-3 10 cm",
     ) == ["succeeded"]
     assert "carried apple-3" in (runner.status("t1").reason or "")  # type: ignore[union-attr]
+
+
+def test_a_vanished_service_fails_the_running_task_after_the_grace() -> None:
+    runner = TaskRunner(ROBOT, itertools.count().__next__, RunnerConfig(vanished_fail_s=1.0))
+    plant = Plant()
+    runner.on_task(spec(), 0)
+    js, c = observe(plant, 10)
+    runner.on_joints(js, 10)
+    runner.on_constraints(c, 20)
+    t0 = int(0.05 * NS)
+    assert runner.tick(t0, {"segmenter": t0}).statuses == []
+    assert all(not s.terminal for s in runner.tick(t0 + int(0.9 * NS), {"segmenter": t0}).statuses)
+    out = runner.tick(t0 + int(1.0 * NS), {"segmenter": t0, "composer": t0 + int(0.5 * NS)})
+    (st,) = out.statuses
+    assert st.state == "failed" and "no live segmenter (for 1.0 s)" in st.reason
+    assert "composer" not in st.reason  # gone only 0.5 s
+    assert out.commands and out.commands[0].hold
+    assert runner.active is None
+
+
+def test_recent_statuses_cover_the_active_task_and_recent_ends() -> None:
+    runner = TaskRunner(ROBOT, itertools.count().__next__)
+    runner.on_task(spec("old"), 0)
+    runner.on_task(spec("old", action="cancel"), 10)
+    runner.on_task(spec("new"), 20 * NS)
+    got = {s.task_id: s.state for s in runner.recent_statuses(30 * NS, within_s=600)}
+    assert got == {"old": "cancelled", "new": "queued"}
+    got = {s.task_id for s in runner.recent_statuses(700 * NS, within_s=600)}
+    assert got == {"new"}
+
+
+def test_missing_services_count_only_services_seen_before() -> None:
+    from services.servo.service import MissingServices
+
+    m = MissingServices()
+    assert m.update({"segmenter": False, "sim": False}, 1) == {}  # never seen: not missing
+    assert m.update({"segmenter": True, "sim": False}, 2) == {}
+    assert m.update({"segmenter": False, "sim": False}, 3) == {"segmenter": 3}
+    assert m.update({"segmenter": False, "sim": False}, 9) == {"segmenter": 3}  # since 3
+    assert m.update({"segmenter": True, "sim": False}, 10) == {}

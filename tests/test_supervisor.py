@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import io
 import os
 import signal
@@ -147,3 +148,109 @@ def test_port_open() -> None:
         port = s.getsockname()[1]
         assert port_open("127.0.0.1", port)
     assert not port_open("127.0.0.1", port)
+
+
+# ------------------------------------------------------------------------------ restarts
+
+
+def test_restart_policy_doubles_up_to_its_cap() -> None:
+    from services.launcher.supervisor import RestartPolicy
+
+    p = RestartPolicy(initial_s=0.5, factor=2.0, max_s=3.0)
+    assert [p.delay(n) for n in (1, 2, 3, 4, 9)] == [0.5, 1.0, 2.0, 3.0, 3.0]
+    with pytest.raises(ValueError):
+        RestartPolicy(initial_s=0)
+
+
+def test_a_dead_child_is_restarted_with_backoff_and_reported(tmp_path: Path) -> None:
+    """A child that dies at once is started again, later each time; the others keep running;
+    every exit and restart is in the log and in the statuses handed to the callback."""
+    from services.launcher.supervisor import ChildStatus, RestartPolicy
+
+    count = tmp_path / "starts"
+    code = f"import pathlib\np = pathlib.Path({str(count)!r})\n"
+    code += "p.write_text(p.read_text() + 'x' if p.exists() else 'x')\nraise SystemExit(3)\n"
+    sink = io.StringIO()
+    sup = Supervisor(sink)
+    sup.start(ProcessSpec("flaky", child(code)))
+    sup.start(ProcessSpec("steady", child(SERVE)))
+    steady_pid = sup.pid("steady")
+    reports: list[list[ChildStatus]] = []
+    stop = threading.Event()
+    policy = RestartPolicy(initial_s=0.2, factor=2.0, max_s=0.8, stable_s=30)
+    t = threading.Timer(3.0, stop.set)
+    t.start()
+    try:
+        sup.supervise(stop, policy, on_change=reports.append, poll_s=0.02)
+    finally:
+        sup.stop()
+    starts = len(count.read_text())
+    # 0.2 + 0.4 + 0.8 + 0.8 ... within 3 s: 4 or 5 starts, never a tight loop
+    assert 3 <= starts <= 6, starts
+    last = {s.name: s for s in reports[-1]}
+    assert last["flaky"].restarts == starts - 1 and last["flaky"].last_exit_code == 3
+    assert last["steady"].restarts == 0 and last["steady"].pid == steady_pid
+    text = sink.getvalue()
+    assert "[up] flaky" in text and "exited with status 3" in text
+    assert "restarted flaky (restart #1" in text
+    assert "restart #2 in 0.4 s" in text and "in 0.8 s" in text
+    assert all(s.to_json()["name"] for s in reports[-1])
+
+
+def test_a_restarted_child_is_reported_live_again(tmp_path: Path) -> None:
+    from services.launcher.supervisor import RestartPolicy
+
+    sink = io.StringIO()
+    sup = Supervisor(sink)
+    sup.start(ProcessSpec("svc", child(SERVE), ready=lambda: True))
+    sup.wait_ready(10)
+    stop = threading.Event()
+    # supervise from this thread (it started the child: see deathsig); kill from a timer
+    killer = threading.Timer(0.3, lambda: os.kill(sup.pid("svc"), signal.SIGKILL))
+    killer.start()
+    threading.Timer(2.5, stop.set).start()
+    try:
+        sup.supervise(stop, RestartPolicy(initial_s=0.1), poll_s=0.02)
+    finally:
+        sup.stop()
+    text = sink.getvalue()
+    assert "exited with status -9" in text and "svc is live again" in text
+
+
+def test_children_die_with_the_supervisor_even_on_sigkill(tmp_path: Path) -> None:
+    """PR_SET_PDEATHSIG: SIGKILL the supervising process; its child goes at once."""
+    if not sys.platform.startswith("linux"):
+        pytest.skip("parent-death signals are Linux-only")
+    pidfile = tmp_path / "pid"
+    code = (
+        "import io, sys, time\n"
+        "from services.launcher.supervisor import ProcessSpec, Supervisor\n"
+        "sup = Supervisor(io.StringIO())\n"
+        f"sup.start(ProcessSpec('c', [sys.executable, '-c', 'import time; time.sleep(120)']))\n"
+        f"open({str(pidfile)!r}, 'w').write(str(sup.pid('c')))\n"
+        "time.sleep(120)\n"
+    )
+    import subprocess
+
+    parent = subprocess.Popen([PY, "-c", code], cwd=Path(__file__).resolve().parents[1])
+    try:
+        deadline = time.monotonic() + 20
+        while not (pidfile.exists() and pidfile.read_text()) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        pid = int(pidfile.read_text())
+        os.kill(pid, 0)  # alive
+        parent.kill()
+        parent.wait(5)
+        deadline = time.monotonic() + 5
+        while time.monotonic() < deadline:
+            try:
+                os.kill(pid, 0)
+            except ProcessLookupError:
+                break
+            with contextlib.suppress(ChildProcessError):
+                os.waitpid(pid, os.WNOHANG)
+            time.sleep(0.02)
+        with pytest.raises(ProcessLookupError):
+            os.kill(pid, 0)
+    finally:
+        parent.kill()

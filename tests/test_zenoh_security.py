@@ -38,7 +38,6 @@ from services.bus.runtime import (
     serve_info,
 )
 from services.bus.session import BusConfigError, BusSettings, open_session
-from services.sim.oracle import oracle_key
 
 REPO = Path(__file__).resolve().parents[1]
 ZDIR = REPO / "deploy" / "zenoh"
@@ -256,10 +255,10 @@ def test_only_the_servo_can_publish_joint_commands(mtls: Join, rogue: str) -> No
         FifoSubscriber(sim, keys.all_robots_key("command"), JointCommand) as commands,
         FifoSubscriber(mtls("gateway"), keys.all_robots_key("joints"), JointState) as states,
     ):
-        # The rogue's link works: a known service's shared topic still flows ...
-        reached = deliver(intruder, joints(7), states, timeout=1.0 if rogue == INTRUDER else 3.0)
-        # ... only an identity outside every ACL subject can do nothing at all.
-        assert (reached is None) == (rogue == INTRUDER)
+        # Joint states pass from the sim, their one publisher, and from nobody else: every
+        # identity may publish only its own topics (services/bus/access.py).
+        reached = deliver(intruder, joints(7), states, timeout=3.0 if rogue == "sim" else 1.0)
+        assert (reached is not None) == (rogue == "sim")
         # The sim's subscription is live at the router before the rogue tries.
         assert deliver(servo, command(0, "t-servo"), commands) is not None
         with declare_publisher(intruder, ROBOT, "command") as pub:
@@ -379,38 +378,29 @@ def _acl(name: str) -> dict:
     return json.loads(config.get_json("access_control"))
 
 
-def test_the_acl_covers_every_bus_key_and_keeps_control_topics_out_of_the_shared_rule() -> None:
-    """A key a service uses that no rule covers would be silently dropped (default deny)."""
-    acl = _acl("router-mtls.json5")
-    assert acl["enabled"] and acl["default_permission"] == "deny"
-    rules = {r["id"]: r for r in acl["rules"]}
-    shared = [zenoh.KeyExpr(k) for k in rules["shared-topics"]["key_exprs"]]
+def test_the_deploy_routers_carry_the_grant_table_of_services_bus_access() -> None:
+    """One table for every router: `up`'s closed bus and both deploy configs (the per-identity
+    rules themselves are tested on the wire in tests/test_bus_access.py)."""
+    from services.bus.access import deploy_access_control
 
-    def covered(key: str) -> bool:
-        return any(k.includes(zenoh.KeyExpr(key)) for k in shared)
+    for name, field in (("router-mtls.json5", "cert_common_names"),
+                        ("router-usrpwd.json5", "usernames")):  # fmt: skip
+        acl, want = _acl(name), deploy_access_control(field)
+        assert acl["enabled"] and acl["default_permission"] == "deny"
+        assert _same_rules(acl, want)
+        subjects = {s["id"]: s[field] for s in acl["subjects"]}
+        assert subjects == {s["id"]: s[field] for s in want["subjects"]}
+        assert set(subjects["known"]) == set(SERVICES)
+        assert [(p["id"], p["rules"], p["subjects"]) for p in acl["policies"]] == [
+            (p["id"], p["rules"], p["subjects"]) for p in want["policies"]
+        ]
 
-    used = [keys.robot_key(ROBOT, t) for t in keys.TOPICS if t not in ("task", "command")]
-    used += [
-        keys.alive_key("segmenter", "seg-0"),
-        keys.info_key("sim", "sim-0"),
-        keys.segment_key("seg-0"),
-        oracle_key(ROBOT),
+
+def _same_rules(acl: dict, want: dict) -> bool:
+    keep = ("id", "permission", "flows", "messages", "key_exprs")
+    return [{k: r[k] for k in keep} for r in acl["rules"]] == [
+        {k: r[k] for k in keep} for r in want["rules"]
     ]
-    assert [k for k in used if not covered(k)] == []
-    assert not covered(keys.command_key(ROBOT)) and not covered(keys.task_key(ROBOT))
-    assert set(rules["send-commands"]["key_exprs"]) == {keys.all_robots_key("command")}
-    assert set(rules["send-tasks"]["key_exprs"]) == {keys.all_robots_key("task")}
-    assert rules["send-commands"]["flows"] == rules["send-tasks"]["flows"] == ["ingress"]
-
-
-def test_mtls_and_usrpwd_routers_enforce_the_same_policy() -> None:
-    mtls, usrpwd = _acl("router-mtls.json5"), _acl("router-usrpwd.json5")
-    assert mtls["rules"] == usrpwd["rules"] and mtls["policies"] == usrpwd["policies"]
-    by_cn = {s["id"]: s["cert_common_names"] for s in mtls["subjects"]}
-    by_user = {s["id"]: s["usernames"] for s in usrpwd["subjects"]}
-    assert by_cn == by_user
-    assert by_cn["gateway"] == ["gateway"] and by_cn["servo"] == ["servo"]
-    assert set(by_cn["services"]) == set(SERVICES)
 
 
 def test_make_certs_is_idempotent_and_adds_only_what_is_missing(tmp_path: Path) -> None:

@@ -38,10 +38,12 @@ from typing import Any, Final
 from services.bus import keys
 
 __all__ = [
+    "DEPLOY_IDENTITIES",
     "GRANTS",
     "IDENTITIES",
     "Grant",
     "access_control",
+    "deploy_access_control",
     "client_auth_config",
     "router_auth_config",
 ]
@@ -75,12 +77,14 @@ class Grant:
 
 
 _ALL_ALIVE: Final = (f"{keys.ALIVE}/**",)
+_INFO_OF: Final = tuple(f"{keys.INFO}/{n}/*" for n in ("servo", "sim", "segmenter", "composer"))
+"""Read-only metadata of each service, asked one service at a time (see the module note)."""
 
 GRANTS: Final[Mapping[str, Grant]] = {
     "gateway": Grant(
         publish=_topics("task"),
         subscribe=_topics("status", "joints", "camera", "mask", "constraints"),
-        query=(f"{keys.SEGMENT}/*",),
+        query=(f"{keys.SEGMENT}/*", *_INFO_OF),
         alive_as="gateway",
         watch=_ALL_ALIVE,
     ),
@@ -115,13 +119,15 @@ GRANTS: Final[Mapping[str, Grant]] = {
     "launcher": Grant(watch=_ALL_ALIVE),
     "monitor": Grant(
         subscribe=(f"{_R}/**",),
-        query=tuple(f"{keys.INFO}/{n}/*" for n in ("servo", "sim", "segmenter", "composer")),
+        query=_INFO_OF,
         watch=_ALL_ALIVE,
     ),
 }
 """Every identity of the bus and its grant."""
 
 IDENTITIES: Final = tuple(GRANTS)
+DEPLOY_IDENTITIES: Final = tuple(n for n in GRANTS if n != "launcher")
+"""The identities of ``deploy/zenoh`` (``launcher`` is ``up``'s own and exists only there)."""
 
 
 def _rule(rid: str, flow: str, messages: Iterable[str], exprs: Iterable[str]) -> dict[str, Any]:
@@ -167,12 +173,13 @@ subscribers are); who may *make* a declaration is the per-identity ingress rules
 
 
 def access_control(
-    subject_field: str = "usernames", grants: Mapping[str, Grant] = GRANTS
+    subject_field: str = "usernames", grants: Mapping[str, Grant] | None = None
 ) -> dict[str, Any]:
     """The router's ``access_control`` section; subjects are matched on ``subject_field``
     (``usernames`` for user/password, ``cert_common_names`` for mutual TLS)."""
     if subject_field not in ("usernames", "cert_common_names"):
         raise ValueError(f"subject_field must be usernames or cert_common_names: {subject_field}")
+    grants = GRANTS if grants is None else grants
     rules: list[dict[str, Any]] = [_SHARED_RULE]
     subjects: list[dict[str, Any]] = [
         {"id": "known", subject_field: list(grants)},
@@ -219,3 +226,17 @@ def client_auth_config(connect: Iterable[str], user: str, password: str) -> dict
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
         "transport": {"auth": {"usrpwd": {"user": user, "password": password}}},
     }
+
+
+def deploy_access_control(subject_field: str) -> dict[str, Any]:
+    """The ``access_control`` of ``deploy/zenoh/router-*.json5`` (every identity but
+    ``launcher``); ``python -m services.bus.access mtls|usrpwd`` prints it."""
+    return access_control(subject_field, {n: GRANTS[n] for n in DEPLOY_IDENTITIES})
+
+
+if __name__ == "__main__":
+    import json
+    import sys
+
+    field = {"mtls": "cert_common_names", "usrpwd": "usernames"}[sys.argv[1]]
+    print(json.dumps(deploy_access_control(field), indent=2))

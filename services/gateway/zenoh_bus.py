@@ -17,7 +17,11 @@ While a robot is watched (the dashboard's stream), ring subscribers of one on it
 viewer asks for the :meth:`~ZenohGatewayBus.live_view`, so decoding runs at the viewer's rate
 and not the camera's. One-off segmentation is a query on ``promptservo/segment/<instance>``.
 
-No work happens in Zenoh callbacks: each subscriber is read by its own thread.
+No work happens in Zenoh callbacks: each subscriber is read by its own thread. Those threads
+(status, joints, delivery) are supervised: a loop that survives any exception from decoding or
+handling a message (logged, counted), and a watchdog thread that restarts one that died anyway
+within ``_WATCHDOG_S``. :meth:`ZenohGatewayBus.health` (``/healthz``) reports every thread that
+is not running, and how often each was restarted (D8).
 """
 
 from __future__ import annotations
@@ -77,6 +81,8 @@ SERVICE_NAME = "gateway"
 _ZENOH_TIMEOUT = "Timeout"
 """The error reply Zenoh itself sends when a query times out (a Responder's errors always read
 ``<ExceptionType>: <message>``)."""
+_WATCHDOG_S = 0.25
+"""How often the watchdog checks the gateway's threads."""
 _EARLY_END = 0.5
 """A segmentation query that ends with no reply before this fraction of its timeout found no
 queryable at all (Zenoh finalises such a query at once), rather than a slow one."""
@@ -114,6 +120,39 @@ class _Watched:
                 sub.close()
 
 
+class _Supervised:
+    """A named daemon thread running ``target`` that :meth:`check` starts again if it died
+    while the bus is open."""
+
+    def __init__(self, name: str, target: Callable[[], None]) -> None:
+        self.name = name
+        self._target = target
+        self.restarts = 0
+        self._thread: threading.Thread | None = None
+
+    def start(self) -> None:
+        self._thread = threading.Thread(target=self._target, name=self.name, daemon=True)
+        self._thread.start()
+
+    @property
+    def alive(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    def check(self) -> bool:
+        """Restart the thread if it is dead; True when it had to."""
+        if self.alive:
+            return False
+        self.restarts += 1
+        log.error("gateway thread %s is not running: restarting it (restart %d)",
+                  self.name, self.restarts)  # fmt: skip
+        self.start()
+        return True
+
+    def join(self, timeout: float) -> None:
+        if self._thread is not None:
+            self._thread.join(timeout)
+
+
 class ZenohGatewayBus:
     """A :class:`~services.gateway.bus.GatewayBus` on a Zenoh session.
 
@@ -149,7 +188,10 @@ class ZenohGatewayBus:
         self._joints_sub: LatestSubscriber[JointState] | None = None
         self._wake = threading.Event()
         self._stop = threading.Event()
-        self._delivery: threading.Thread | None = None
+        self._threads: dict[str, _Supervised] = {}
+        self._watchdog: threading.Thread | None = None
+        self.consumer_errors = 0
+        """Exceptions raised while receiving or handling a message (each logged)."""
         self._closed = False
         self._frames = FrameCounter()
         self._watched: dict[str, _Watched] = {}
@@ -174,19 +216,31 @@ class ZenohGatewayBus:
         if self._on_status is not None or self._closed:
             raise RuntimeError("ZenohGatewayBus.start may be called once, before close")
         self._on_status = on_status
-        self._status_sub = FifoSubscriber(
+        status_sub = self._status_sub = FifoSubscriber(
             self.session, keys.all_robots_key("status"), TaskStatus, capacity=1024
         )
-        self._status_sub.run_in_thread(self._handle_status, name="gateway:status")
-        self._joints_sub = LatestSubscriber(
+        joints_sub = self._joints_sub = LatestSubscriber(
             self.session, keys.all_robots_key("joints"), JointState, capacity=256
         )
-        self._joints_sub.run_in_thread(self._handle_joints, name="gateway:joints")
         self._watchers = {s: LivelinessWatcher(self.session, s) for s in self.services}
-        self._delivery = threading.Thread(
-            target=self._deliver_loop, name="gateway:delivery", daemon=True
+        self._threads = {
+            t.name: t
+            for t in (
+                _Supervised(
+                    "gateway:status", lambda: self._consume(status_sub, self._handle_status)
+                ),
+                _Supervised(
+                    "gateway:joints", lambda: self._consume(joints_sub, self._handle_joints)
+                ),
+                _Supervised("gateway:delivery", self._deliver_loop),
+            )
+        }
+        for t in self._threads.values():
+            t.start()
+        self._watchdog = threading.Thread(
+            target=self._watch_threads, name="gateway:watchdog", daemon=True
         )
-        self._delivery.start()
+        self._watchdog.start()
         # Announced last, once the bus side is ready; uvicorn opens the HTTP socket right after
         # startup, so an HTTP client should still poll /healthz rather than trust the token.
         self._token = declare_liveliness(self.session, SERVICE_NAME, self.instance)
@@ -198,8 +252,11 @@ class ZenohGatewayBus:
         self._closed = True
         self._stop.set()
         self._wake.set()
-        if self._delivery is not None:
-            self._delivery.join(2.0)
+        if self._watchdog is not None:
+            self._watchdog.join(2.0)
+        delivery = self._threads.get("gateway:delivery")
+        if delivery is not None:
+            delivery.join(2.0)
         if self._token is not None:
             with contextlib.suppress(zenoh.ZError):
                 self._token.undeclare()
@@ -233,9 +290,24 @@ class ZenohGatewayBus:
             return BusHealth(False, "the Zenoh session is closed")
         if self._on_status is None:
             return BusHealth(False, "the gateway bus has not started")
-        if self._delivery is not None and not self._delivery.is_alive():
-            return BusHealth(False, "the task delivery thread stopped; see the gateway log")
-        return BusHealth(True, f"{self._describe}, instance {self.instance}")
+        dead = [name for name, t in self._threads.items() if not t.alive]
+        restarted = {name: t.restarts for name, t in self._threads.items() if t.restarts}
+        note = (
+            "; restarted threads: " + ", ".join(f"{n} x{c}" for n, c in restarted.items())
+            if restarted
+            else ""
+        )
+        if self._watchdog is not None and not self._watchdog.is_alive():
+            dead.append("gateway:watchdog")
+        if dead:
+            return BusHealth(
+                False, f"gateway thread(s) not running: {', '.join(dead)}{note}; see the log"
+            )
+        return BusHealth(True, f"{self._describe}, instance {self.instance}{note}")
+
+    def thread_states(self) -> dict[str, dict[str, object]]:
+        """Each supervised thread: whether it runs, and how often it was restarted."""
+        return {n: {"alive": t.alive, "restarts": t.restarts} for n, t in self._threads.items()}
 
     def watch(self, robot: str) -> None:
         keys.validate_id(robot)
@@ -300,6 +372,28 @@ class ZenohGatewayBus:
         )
 
     # ---------------------------------------------------------------------------- threads
+
+    def _consume(
+        self, sub: FifoSubscriber[Any] | LatestSubscriber[Any], fn: Callable[[Any], object]
+    ) -> None:
+        """Hand every message of ``sub`` to ``fn`` until the bus closes; an exception from
+        receiving or from ``fn`` is logged and counted, and the loop goes on."""
+        while not self._stop.is_set() and not sub.closed:
+            try:
+                msg = sub.recv()  # blocks (no polling); None once the subscriber is closed
+                if msg is not None:
+                    fn(msg)
+            except Exception:
+                self.consumer_errors += 1
+                log.exception("gateway consumer of %s failed (error %d); going on", sub.key,
+                              self.consumer_errors)  # fmt: skip
+
+    def _watch_threads(self) -> None:
+        while not self._stop.wait(_WATCHDOG_S):
+            for t in self._threads.values():
+                if self._stop.is_set():
+                    return
+                t.check()
 
     def _handle_status(self, status: TaskStatus) -> None:
         self.outbox.acknowledge(status)

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -199,6 +200,11 @@ class Supervisor:
         env.setdefault("PYTHONUNBUFFERED", "1")
         argv = list(spec.argv)
         if self.deathsig:
+            # the wrapper's exec would fail only inside the child: check the program here
+            if not argv or shutil.which(argv[0], path=env.get("PATH")) is None:
+                raise StartupError(
+                    f"cannot start {spec.name} ({' '.join(argv)}): no such program {argv[:1]}"
+                )
             argv = [sys.executable, _DEATHSIG, str(os.getpid()), *argv]
         try:
             proc = subprocess.Popen(

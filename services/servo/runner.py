@@ -338,11 +338,18 @@ class TaskRunner:
             self._holding = True
             task.reason = f"constraints stale for {stale:.1f} s; holding the arm still"
             hold = self._hold_command(task)
-            # the hold is a command like any other: the next step needs a frame taken after it
-            # (a frame the robot publishes between executing it and a later command would
-            # otherwise pass for the later command's result)
-            self._last_cmd_q = hold.q_target.copy() if hold.q_target.size else None
-            self._last_cmd_ns = now_ns if hold.q_target.size else None
+            js = self.latest_joints
+            after_last = (
+                js is not None and self._last_cmd_ns is not None and js.stamp_ns > self._last_cmd_ns
+            )
+            if not after_last:
+                # the hold may move the arm away from where the last command left it (the
+                # joints it holds were measured before): the next step needs a frame taken
+                # after the hold. Otherwise it holds the state the last command reached, and a
+                # frame of that state still in the pipeline is as good as a later one, so a
+                # hold that comes early (a slow segmenter) costs no step.
+                self._last_cmd_q = hold.q_target.copy() if hold.q_target.size else None
+                self._last_cmd_ns = now_ns if hold.q_target.size else None
             out.commands.append(hold)
             out.statuses.append(self._status(task))
         return out

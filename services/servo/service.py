@@ -13,8 +13,8 @@ Bus wiring only; the lifecycle (gating, watchdog, grasp sequence) is
 All messages are handled in one service thread in arrival order per subscriber; a watchdog tick
 runs every ``--tick`` seconds. One servo instance serves every robot.
 
-Liveliness: the servo watches the segmenter and composer tokens, and a running task fails
-``--vanished-fail`` seconds after the last instance of either vanished (rather than after
+Liveliness: the servo watches the segmenter, composer and sim tokens, and a running task fails
+``--vanished-fail`` seconds after the last instance of any of them vanished (rather than after
 ``--stale-fail`` of silence). It also watches the gateway's: whenever a gateway instance
 appears (a restarted gateway, or a second one), the servo re-publishes the status of its active
 tasks and of those that ended in the last ten minutes, so the gateway records the true outcome
@@ -68,23 +68,27 @@ __all__ = ["SERVICE", "ServoMetrics", "add_arguments", "main", "run", "serve"]
 SERVICE = "servo"
 log = logging.getLogger("promptservo.servo")
 
-NEEDED_SERVICES = ("segmenter", "composer")
-"""Services a running task needs; their liveliness is watched."""
+NEEDED_SERVICES = ("segmenter", "composer", "sim")
+"""Services a running task needs; their liveliness is watched. One never seen live is not
+counted missing (a real robot's driver need not be the sim; the stale-constraints watchdog
+still applies)."""
 
 
 class MissingServices:
     """Since when each needed service has had no live instance (pure; fed what the watchers
-    see at each tick)."""
+    see at each tick). Only a service seen live before counts: missing means vanished."""
 
     def __init__(self) -> None:
         self._since: dict[str, int] = {}
+        self._seen: set[str] = set()
 
     def update(self, live: dict[str, bool], now_ns: int) -> dict[str, int]:
         """``{service: missing since (ns)}`` for every service in ``live`` that is not."""
         for name, alive in live.items():
             if alive:
+                self._seen.add(name)
                 self._since.pop(name, None)
-            else:
+            elif name in self._seen:
                 self._since.setdefault(name, now_ns)
         return dict(self._since)
 
