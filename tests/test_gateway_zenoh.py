@@ -280,3 +280,49 @@ def test_the_command_serves_and_stops_cleanly_on_sigterm(
         if proc.poll() is None:
             proc.kill()
             proc.communicate()
+
+
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")
+def test_a_dead_consumer_thread_shows_in_healthz_and_is_restarted(endpoint: str) -> None:
+    """D8: a gateway thread that dies (here: its loop is made to raise an exception no handler
+    catches) makes /healthz unavailable, naming it, until the watchdog has restarted it; an
+    ordinary exception in a handler is logged and counted, and the thread goes on."""
+    bus = ZenohGatewayBus.open(settings_for(endpoint), instance="gw-d8")
+    seen: list[TaskStatus] = []
+    calls = {"n": 0}
+
+    def on_status(status: TaskStatus) -> None:
+        calls["n"] += 1
+        if status.task_id == "boom":
+            raise RuntimeError("a handler bug")
+        if status.task_id == "die":
+            raise SystemExit("the thread dies")  # not an Exception: escapes every handler
+        seen.append(status)
+
+    bus.start(on_status)
+    peer = open_session(settings_for(endpoint))
+    try:
+        assert bus.health().ok
+        for tid in ("boom", "ok-1"):
+            publish(peer, TaskStatus(robot=ROBOT, frame_id=0, task_id=tid, state="queued"))
+        assert until(lambda: [s.task_id for s in seen] == ["ok-1"], 5)
+        assert bus.consumer_errors == 1 and bus.health().ok
+        states: list[str] = []
+        orig = bus._threads["gateway:status"].check  # noqa: SLF001
+
+        def slow_check() -> bool:  # record /healthz while the thread is down, then restart it
+            if not bus._threads["gateway:status"].alive:  # noqa: SLF001
+                states.append(bus.health().detail)
+            return orig()
+
+        bus._threads["gateway:status"].check = slow_check  # type: ignore[method-assign]  # noqa: SLF001
+        publish(peer, TaskStatus(robot=ROBOT, frame_id=0, task_id="die", state="queued"))
+        assert until(lambda: bus.thread_states()["gateway:status"]["restarts"] == 1, 5)
+        assert states and "not running: gateway:status" in states[0]
+        assert until(lambda: bus.health().ok, 5)
+        assert "restarted threads: gateway:status x1" in bus.health().detail
+        publish(peer, TaskStatus(robot=ROBOT, frame_id=0, task_id="ok-2", state="queued"))
+        assert until(lambda: [s.task_id for s in seen] == ["ok-1", "ok-2"], 5)
+    finally:
+        peer.close()
+        bus.close()

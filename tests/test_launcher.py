@@ -196,3 +196,41 @@ def test_a_newcomer_adopts_the_running_tasks_of_its_peers() -> None:
     fresh = ActiveTasks()
     assert fresh.adopt(peer.snapshot()) == 2 and fresh.get("r1").prompt == "the red apple"  # type: ignore[union-attr]
     assert fresh.adopt({"r3": "junk"}) == 0 and fresh.adopt(None) == 0
+
+
+def test_up_closes_the_bus_per_identity_unless_told_not_to(tmp_path: Path) -> None:
+    from services.launcher.buslock import write_bus_files
+
+    args = build_parser().parse_args(
+        ["up", "--oracle", "--port", "7601", "--out", str(tmp_path), "--rate-limit", "5/s"]
+    )
+    files = write_bus_files(tmp_path, "tcp/127.0.0.1:7601", "tcp/127.0.0.1:7601")
+    specs = {s.name: s for s in build_specs(args, live=lambda s, i: True, python="py",
+                                            bus_files=files)}  # fmt: skip
+    names = ("segmenter", "servo", "composer", "sim", "gateway")
+    for name, identity in [("router", None), *((n, n) for n in names)]:
+        argv = list(specs[name].argv)
+        cfg = argv[argv.index("--zenoh-config") + 1]
+        want = files.router if identity is None else files.client(identity)
+        assert cfg == str(want), name
+    gw = list(specs["gateway"].argv)
+    assert gw[gw.index("--db") + 1] == str(tmp_path / "gateway.sqlite3")  # under --out
+    assert gw[gw.index("--rate-limit") + 1] == "5/s"
+    assert specs["gateway"].env["PROMPTSERVO_SUPERVISOR_STATUS"].endswith("supervisor.json")
+    open_args = build_parser().parse_args(["up", "--insecure-bus", "--out", str(tmp_path)])
+    assert all("--zenoh-config" not in s.argv for s in build_specs(open_args, lambda s, i: True))
+
+
+def test_up_keeps_its_api_key_across_starts(tmp_path: Path) -> None:
+    from services.launcher.up import ensure_key
+
+    path = tmp_path / "gateway-api-key"
+    key, reused = ensure_key(path)
+    assert not reused and path.stat().st_mode & 0o777 == 0o600
+    assert ensure_key(path) == (key, True)
+    path.chmod(0o644)  # readable by others: not trusted, replaced
+    key2, reused = ensure_key(path)
+    assert not reused and key2 != key and path.stat().st_mode & 0o777 == 0o600
+    path.write_text("# nothing here\n")
+    path.chmod(0o600)
+    assert ensure_key(path)[1] is False
