@@ -346,3 +346,24 @@ def test_missing_services_count_only_services_seen_before() -> None:
     assert m.update({"segmenter": False, "sim": False}, 3) == {"segmenter": 3}
     assert m.update({"segmenter": False, "sim": False}, 9) == {"segmenter": 3}  # since 3
     assert m.update({"segmenter": True, "sim": False}, 10) == {}
+
+
+def test_the_hold_threshold_follows_a_slow_pipeline_within_bounds() -> None:
+    cfg = RunnerConfig(stale_hold_s=0.15, hold_factor=2.5, stale_hold_max_s=0.5)
+    runner = TaskRunner(ROBOT, itertools.count().__next__, cfg)
+    plant = Plant()
+    # frames from before the task never count as a step, so the task stays put while the
+    # constraints' arrival times are all the threshold sees
+    runner.on_task(spec(created_ns=10**18), 0)
+    assert runner.hold_after_s() == 0.15
+    t = 0
+    for period_s, want in ((0.04, 0.15), (0.1, 0.25), (0.4, 0.5)):
+        for _ in range(21):
+            t += int(period_s * NS)
+            js, c = observe(plant, t)
+            runner.on_joints(js, t)
+            runner.on_constraints(c, t)
+        assert runner.hold_after_s() == pytest.approx(want), period_s
+    # no fresh constraints for 0.3 s at a 0.4 s pipeline: not held yet; at 0.55 s: held
+    assert not any(cmd.hold for cmd in runner.tick(t + int(0.3 * NS)).commands)
+    assert any(cmd.hold for cmd in runner.tick(t + int(0.55 * NS)).commands)

@@ -104,7 +104,14 @@ class Up:
         assert until(ok, timeout), f"the stack did not come back:\n{self.tail()}"
 
     def post(self, robot: str, prompt: str = "the banana") -> str:
-        r = self.http("POST", "/v1/tasks", json={"robot": robot, "prompt": prompt})
+        """Start a task; while the sim closes another robot's recording (seconds on a loaded
+        machine) its robots can look disconnected: try again for a while."""
+        deadline = time.monotonic() + 30
+        while True:
+            r = self.http("POST", "/v1/tasks", json={"robot": robot, "prompt": prompt})
+            if r.status_code == 202 or time.monotonic() > deadline or "robot_" not in r.text:
+                break
+            time.sleep(0.2)
         assert r.status_code == 202, r.text
         return str(r.json()["id"])
 

@@ -17,7 +17,8 @@ settle timeout must have passed. The joint angles used are
 the ones measured with that very frame (the sim gives a capture's camera frame and joint state
 the same ``frame_id``), so error and angles always belong together.
 
-Watchdog: with no fresh constraints for ``stale_hold_s`` the arm is told to hold still; after
+Watchdog: with no fresh constraints for :meth:`TaskRunner.hold_after_s` (``stale_hold_s``, 0.15 s,
+longer only while the pipeline itself runs slower) the arm is told to hold still; after
 ``stale_fail_s`` the task fails, naming the services that feed it. Sooner than that, a service
 the task needs (segmenter, composer) whose last liveliness token vanished ``vanished_fail_s``
 ago fails it, with that reason (:meth:`TaskRunner.tick`'s ``missing``). The grasp sequence after
@@ -57,10 +58,15 @@ class RunnerConfig:
     """Timing of the task lifecycle (seconds) and the settle test (radians, rad/s)."""
 
     stale_hold_s: float = 0.15
-    """No fresh constraints for this long while servoing: hold the arm still. With the
-    watchdog's tick (0.05 s in the servo service) the hold goes out within 0.2 s of the last
-    fresh constraints; the lockstep pipeline delivers them every 45-120 ms on 2 CPU cores
-    (docs/reliability.md), and a hold that comes too early costs one frame, nothing more."""
+    """No fresh constraints for this long while servoing: hold the arm still (the floor of the
+    adaptive threshold below). With the watchdog's tick (0.025 s in the servo service) the hold
+    goes out within 0.2 s of the last fresh constraints while the loop runs at its usual
+    45-70 ms a step (docs/reliability.md); a hold that comes early costs no step."""
+    hold_factor: float = 2.5
+    """...or, when the loop is slower (a loaded machine), this many times the median interval
+    between the task's last constraints, so a slow but live pipeline is not held each step..."""
+    stale_hold_max_s: float = 0.5
+    """...but never later than this (or than ``stale_hold_s``, if that is longer)."""
     stale_fail_s: float = 15.0
     """No fresh constraints for this long: fail the task (segmenter or composer gone)."""
     vanished_fail_s: float = 1.0
@@ -177,6 +183,7 @@ class TaskRunner:
         self._last_cmd_q: np.ndarray | None = None
         self._last_cmd_ns: int | None = None
         self._last_fresh_ns: int = 0
+        self._fresh: deque[int] = deque(maxlen=21)
         self._holding = False
         self._grasp_step: int | None = None
         self._grasp_sent_ns = 0
@@ -239,6 +246,7 @@ class TaskRunner:
         self._last_cmd_q = None
         self._last_cmd_ns = None
         self._last_fresh_ns = now_ns
+        self._fresh.clear()
         self._holding = False
         self._grasp_step = None
         out.statuses.append(self._status(task))
@@ -260,6 +268,7 @@ class TaskRunner:
         if c.task_id is not None and c.task_id != task.spec.task_id:
             return Outputs()  # a mask of an earlier task still in flight
         self._last_fresh_ns = now_ns
+        self._fresh.append(now_ns)
         js = self._joints_for(c)
         if js is None or not self._counts(c, js):
             return Outputs()
@@ -334,7 +343,7 @@ class TaskRunner:
             )
             out.commands.append(self._hold_command(task))
             out.statuses.append(self._status(task))
-        elif stale > self.config.stale_hold_s and not self._holding and self.latest_joints:
+        elif stale > self.hold_after_s() and not self._holding and self.latest_joints:
             self._holding = True
             task.reason = f"constraints stale for {stale:.1f} s; holding the arm still"
             hold = self._hold_command(task)
@@ -353,6 +362,17 @@ class TaskRunner:
             out.commands.append(hold)
             out.statuses.append(self._status(task))
         return out
+
+    def hold_after_s(self) -> float:
+        """The watchdog's hold threshold now: ``stale_hold_s``, or ``hold_factor`` times the
+        median interval of the task's recent constraints when that is longer, at most
+        ``stale_hold_max_s``."""
+        cfg = self.config
+        if len(self._fresh) < 5:
+            return cfg.stale_hold_s
+        t = np.asarray(self._fresh, dtype=np.int64)
+        median = float(np.median(np.diff(t))) / NS
+        return max(cfg.stale_hold_s, min(cfg.stale_hold_max_s, cfg.hold_factor * median))
 
     # ------------------------------------------------------------------ internals
 

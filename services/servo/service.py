@@ -137,7 +137,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="fail a running task when no segmenter or composer has been live this long "
         "(%(default)s s)",
     )
-    parser.add_argument("--tick", type=float, default=0.05, help="watchdog period (0.05 s)")
+    parser.add_argument("--tick", type=float, default=0.025, help="watchdog period (0.025 s)")
     parser.add_argument("--log-level", default="INFO", help="logging level (INFO)")
     add_bus_arguments(parser)
     add_observability_arguments(parser)
