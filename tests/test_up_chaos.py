@@ -295,7 +295,13 @@ def test_killing_a_service_mid_task_keeps_the_stack_up(stack: Up, victim: str) -
           f"first mask {failover if failover is None else round(failover, 2)} s after")  # fmt: skip
     assert task["reason"], task
     assert ended_in <= 15.0, task
-    print("events:", [(e["state"], e["reason"][:80]) for e in stack.task(tid).get("events", [])])
+    with stack.trace.lock:
+        gaps = np.diff([t for t in stack.trace.constraints if killed_at - 3 < t <= killed_at])
+        holds = sum(1 for t, h in stack.trace.commands if h and killed_at - 3 < t <= killed_at)
+    if gaps.size:
+        p50, p90 = np.median(gaps) * 1000, np.percentile(gaps, 90) * 1000
+        print(f"before the kill (3 s): constraints every {p50:.0f} ms (p90 {p90:.0f} ms), "
+              f"{holds} watchdog hold(s)")  # fmt: skip
     if victim == "segmenter":
         assert task["state"] == "succeeded", task  # the other segmenter took robot-0 over
         assert failover is not None and failover <= 6.0
@@ -345,3 +351,26 @@ def test_a_gateway_restart_loses_no_task_and_keeps_true_outcomes(stack: Up) -> N
     print(f"\ngateway back after {back:.2f} s; every task settled {settled:.2f} s after the kill: "
           + ", ".join(f"{t['state']} ({t['reason'][:60]})" for t in ends.values()))  # fmt: skip
     assert stack.proc.poll() is None
+
+
+def test_a_task_that_ends_before_the_sim_starts_it_does_not_wedge_the_robot(stack: Up) -> None:
+    """D3: start A, cancel it at step 3 (the sim then closes A's recording); start B and cancel
+    it right after the servo acknowledges it, so B can end before the sim begins it; start C:
+    C must run to its end."""
+    stack.wait_all_live()
+    a = stack.post("robot-1")
+    until(lambda: stack.task(a)["step"] >= 3 or stack.task(a)["state"] in TERMINAL, 30, 0.02)
+    assert stack.http("DELETE", f"/v1/tasks/{a}").status_code in (200, 202)
+    stack.wait_state(a, TERMINAL, 20)
+    b = stack.post("robot-1")
+
+    def acknowledged() -> bool:
+        return any("waiting for" in e["reason"] for e in stack.task(b)["events"])
+
+    assert until(acknowledged, 20, 0.01)
+    time.sleep(0.02)
+    assert stack.http("DELETE", f"/v1/tasks/{b}").status_code in (200, 202)
+    stack.wait_state(b, TERMINAL, 20)
+    c = stack.post("robot-1")
+    done = stack.wait_state(c, TERMINAL, 60)
+    assert done["state"] == "succeeded", done
