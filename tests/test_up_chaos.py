@@ -63,6 +63,7 @@ class Trace:
     constraints: list[float] = field(default_factory=list)
     masks: list[tuple[float, str]] = field(default_factory=list)
     commands: list[tuple[float, bool]] = field(default_factory=list)
+    """(arrival, is an arm hold)"""
     statuses: list[TaskStatus] = field(default_factory=list)
     lock: threading.Lock = field(default_factory=threading.Lock)
 
@@ -163,8 +164,8 @@ def _monitor(stack: Up) -> zenoh.Session:
 
     def on_command(sample: zenoh.Sample) -> None:
         c = decode(sample.payload.to_bytes(), JointCommand)
-        with t.lock:
-            t.commands.append((time.monotonic(), bool(c.hold)))
+        with t.lock:  # a hold of the arm (gripper steps are sent as holds too: not those)
+            t.commands.append((time.monotonic(), bool(c.hold) and c.gripper == "none"))
 
     def on_status(sample: zenoh.Sample) -> None:
         s = decode(sample.payload.to_bytes(), TaskStatus)
