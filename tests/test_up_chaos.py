@@ -310,8 +310,11 @@ def test_killing_a_service_mid_task_keeps_the_stack_up(stack: Up, victim: str) -
         assert task["state"] == "failed" and "no live servo" in task["reason"], task
     else:
         assert task["state"] == "failed" and f"no live {victim}" in task["reason"], task
-    if victim != "servo":  # a dead servo sends nothing; the arm stays where it last moved it
+    if victim in ("composer", "sim"):  # constraints stop for good: the watchdog must hold
         assert hold is not None and hold <= 1.0, hold
+    elif victim == "segmenter":  # masks resume; a hold only if the gap outlasted the threshold
+        assert hold is None or hold <= 1.0, hold
+    # (a dead servo sends nothing; the arm stays where its last command left it)
     stack.wait_all_live()
     after = stack.status_file()
     assert after[name]["restarts"] == before[name]["restarts"] + 1
