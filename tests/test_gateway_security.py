@@ -378,7 +378,8 @@ def test_up_hands_the_gateway_a_fresh_key_unless_told_otherwise(tmp_path: Path) 
 
     argv = gateway_argv()
     assert argv[argv.index("--api-keys-file") + 1] == str(tmp_path / API_KEY_FILE)
-    assert "--no-auth" not in argv and "--db" not in argv
+    assert "--no-auth" not in argv
+    assert argv[argv.index("--db") + 1] == str(tmp_path / "gateway.sqlite3")  # under --out
     assert "--no-auth" in gateway_argv("--no-auth")
     argv = gateway_argv("--api-keys-file", "/etc/keys", "--gateway-db", "/tmp/x.sqlite3")
     assert argv[argv.index("--api-keys-file") + 1] == "/etc/keys"

@@ -188,7 +188,8 @@ def test_a_dead_child_is_restarted_with_backoff_and_reported(tmp_path: Path) -> 
     # 0.2 + 0.4 + 0.8 + 0.8 ... within 3 s: 4 or 5 starts, never a tight loop
     assert 3 <= starts <= 6, starts
     last = {s.name: s for s in reports[-1]}
-    assert last["flaky"].restarts == starts - 1 and last["flaky"].last_exit_code == 3
+    # the last restart may be stopped before it wrote its mark
+    assert last["flaky"].restarts in (starts - 1, starts) and last["flaky"].last_exit_code == 3
     assert last["steady"].restarts == 0 and last["steady"].pid == steady_pid
     text = sink.getvalue()
     assert "[up] flaky" in text and "exited with status 3" in text
