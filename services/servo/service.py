@@ -103,6 +103,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="hold the arm when constraints are older than this (%(default)s s)",
     )
     parser.add_argument(
+        "--stale-hold-max",
+        type=float,
+        default=RunnerConfig.stale_hold_max_s,
+        metavar="S",
+        help="while the pipeline runs slower, hold after --hold-factor times its median "
+        "constraint interval, but at most this long (%(default)s s; = --stale-hold: fixed)",
+    )
+    parser.add_argument(
+        "--hold-factor",
+        type=float,
+        default=RunnerConfig.hold_factor,
+        metavar="K",
+        help="see --stale-hold-max (%(default)s)",
+    )
+    parser.add_argument(
         "--stale-fail",
         type=float,
         default=RunnerConfig.stale_fail_s,
@@ -317,6 +332,8 @@ def run(args: argparse.Namespace, stop: ShutdownFlag | threading.Event) -> int:
     metrics = ServoMetrics(instance)
     config = RunnerConfig(
         stale_hold_s=args.stale_hold,
+        stale_hold_max_s=args.stale_hold_max,
+        hold_factor=args.hold_factor,
         stale_fail_s=args.stale_fail,
         gripper_timeout_s=args.gripper_timeout,
         settle=args.settle,
