@@ -17,8 +17,11 @@ settle timeout must have passed. The joint angles used are
 the ones measured with that very frame (the sim gives a capture's camera frame and joint state
 the same ``frame_id``), so error and angles always belong together.
 
-Watchdog: with no fresh constraints for ``stale_hold_s`` the arm is told to hold still; after
-``stale_fail_s`` the task fails, naming the services that feed it. The grasp sequence after
+Watchdog: with no fresh constraints for :meth:`TaskRunner.hold_after_s` (``stale_hold_s``, 0.15 s,
+longer only while the pipeline itself runs slower) the arm is told to hold still; after
+``stale_fail_s`` the task fails, naming the services that feed it. Sooner than that, a service
+the task needs (segmenter, composer) whose last liveliness token vanished ``vanished_fail_s``
+ago fails it, with that reason (:meth:`TaskRunner.tick`'s ``missing``). The grasp sequence after
 convergence is lower, close, raise (on the planar sim, raising a held object carries it
 10 cm across the table: its stand-in for lifting), each confirmed by the robot's
 :class:`~services.bus.messages.JointState` (``gripper_lowered``, ``grasped``) or failed on a
@@ -68,10 +71,20 @@ class Stepper(Protocol):
 class RunnerConfig:
     """Timing of the task lifecycle (seconds) and the settle test (radians, rad/s)."""
 
-    stale_hold_s: float = 1.0
-    """No fresh constraints for this long while servoing: hold the arm still."""
+    stale_hold_s: float = 0.15
+    """No fresh constraints for this long while servoing: hold the arm still (the floor of the
+    adaptive threshold below). With the watchdog's tick (0.025 s in the servo service) the hold
+    goes out within 0.2 s of the last fresh constraints while the loop runs at its usual
+    45-70 ms a step (docs/reliability.md); a hold that comes early costs no step."""
+    hold_factor: float = 2.5
+    """...or, when the loop is slower (a loaded machine), this many times the median interval
+    between the task's last constraints, so a slow but live pipeline is not held each step..."""
+    stale_hold_max_s: float = 0.5
+    """...but never later than this (or than ``stale_hold_s``, if that is longer)."""
     stale_fail_s: float = 15.0
     """No fresh constraints for this long: fail the task (segmenter or composer gone)."""
+    vanished_fail_s: float = 1.0
+    """A needed service with no live instance for this long fails the running task."""
     settle: bool = False
     """Wait, after each command, for a frame showing the arm settled (for robots that stream
     at their own rate). Off, the first frame captured after the command counts: right for the
@@ -192,6 +205,7 @@ class TaskRunner:
         self._last_cmd_q: np.ndarray | None = None
         self._last_cmd_ns: int | None = None
         self._last_fresh_ns: int = 0
+        self._fresh: deque[int] = deque(maxlen=21)
         self._holding = False
         self._grasp_step: int | None = None
         self._grasp_sent_ns = 0
@@ -254,6 +268,7 @@ class TaskRunner:
         self._last_cmd_q = None
         self._last_cmd_ns = None
         self._last_fresh_ns = now_ns
+        self._fresh.clear()
         self._holding = False
         self._grasp_step = None
         out.statuses.append(self._status(task))
@@ -277,6 +292,7 @@ class TaskRunner:
         if c.task_id is not None and c.task_id != task.spec.task_id:
             return Outputs()  # a mask of an earlier task still in flight
         self._last_fresh_ns = now_ns
+        self._fresh.append(now_ns)
         js = self._joints_for(c)
         if js is None or not self._counts(c, js):
             return Outputs()
@@ -301,12 +317,41 @@ class TaskRunner:
         out.extend(self._apply(task, cmd, js, now_ns, c))
         return out
 
-    def tick(self, now_ns: int) -> Outputs:
-        """The watchdog: call a few times a second."""
+    def recent_statuses(self, now_ns: int, within_s: float = 600.0) -> list[TaskStatus]:
+        """The status of the active task and of every task that ended within ``within_s``:
+        what a gateway that (re)appears needs to learn the true outcome of each."""
+        horizon = now_ns - int(within_s * NS)
+        return [
+            self._status(t)
+            for t in self._tasks.values()
+            if not t.terminal or (t.finished_ns is not None and t.finished_ns >= horizon)
+        ]
+
+    def tick(self, now_ns: int, missing: Mapping[str, int] | None = None) -> Outputs:
+        """The watchdog: call a few times a second. ``missing``: each needed service with no
+        live instance, and since when (ns)."""
         task = self._active
         out = Outputs()
         if task is None:
             return out
+        if missing and task.state in ("queued", "probing", "servoing"):
+            gone = {
+                name: (now_ns - since) / NS
+                for name, since in missing.items()
+                if now_ns - since >= self.config.vanished_fail_s * NS
+            }
+            if gone:
+                what = ", ".join(f"{n} (for {s:.1f} s)" for n, s in sorted(gone.items()))
+                self._end(
+                    task,
+                    "failed",
+                    f"no live {what}: its liveliness token vanished, so it stopped or lost the "
+                    "bus; the arm holds still",
+                    now_ns,
+                )
+                out.commands.append(self._hold_command(task))
+                out.statuses.append(self._status(task))
+                return out
         if task.state == "grasping":
             if now_ns - self._grasp_sent_ns > self.config.gripper_timeout_s * NS:
                 out.extend(self._grasp_timeout(task, now_ns))
@@ -322,18 +367,36 @@ class TaskRunner:
             )
             out.commands.append(self._hold_command(task))
             out.statuses.append(self._status(task))
-        elif stale > self.config.stale_hold_s and not self._holding and self.latest_joints:
+        elif stale > self.hold_after_s() and not self._holding and self.latest_joints:
             self._holding = True
             task.reason = f"constraints stale for {stale:.1f} s; holding the arm still"
             hold = self._hold_command(task)
-            # the hold is a command like any other: the next step needs a frame taken after it
-            # (a frame the robot publishes between executing it and a later command would
-            # otherwise pass for the later command's result)
-            self._last_cmd_q = hold.q_target.copy() if hold.q_target.size else None
-            self._last_cmd_ns = now_ns if hold.q_target.size else None
+            js = self.latest_joints
+            after_last = (
+                js is not None and self._last_cmd_ns is not None and js.stamp_ns > self._last_cmd_ns
+            )
+            if not after_last:
+                # the hold may move the arm away from where the last command left it (the
+                # joints it holds were measured before): the next step needs a frame taken
+                # after the hold. Otherwise it holds the state the last command reached, and a
+                # frame of that state still in the pipeline is as good as a later one, so a
+                # hold that comes early (a slow segmenter) costs no step.
+                self._last_cmd_q = hold.q_target.copy() if hold.q_target.size else None
+                self._last_cmd_ns = now_ns if hold.q_target.size else None
             out.commands.append(hold)
             out.statuses.append(self._status(task))
         return out
+
+    def hold_after_s(self) -> float:
+        """The watchdog's hold threshold now: ``stale_hold_s``, or ``hold_factor`` times the
+        median interval of the task's recent constraints when that is longer, at most
+        ``stale_hold_max_s``."""
+        cfg = self.config
+        if len(self._fresh) < 5:
+            return cfg.stale_hold_s
+        t = np.asarray(self._fresh, dtype=np.int64)
+        median = float(np.median(np.diff(t))) / NS
+        return max(cfg.stale_hold_s, min(cfg.stale_hold_max_s, cfg.hold_factor * median))
 
     # ------------------------------------------------------------------ internals
 

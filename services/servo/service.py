@@ -12,6 +12,13 @@ Bus wiring only; the lifecycle (gating, watchdog, grasp sequence) is
 
 All messages are handled in one service thread in arrival order per subscriber; a watchdog tick
 runs every ``--tick`` seconds. One servo instance serves every robot.
+
+Liveliness: the servo watches the segmenter, composer and sim tokens, and a running task fails
+``--vanished-fail`` seconds after the last instance of any of them vanished (rather than after
+``--stale-fail`` of silence). It also watches the gateway's: whenever a gateway instance
+appears (a restarted gateway, or a second one), the servo re-publishes the status of its active
+tasks and of those that ended in the last ten minutes, so the gateway records the true outcome
+of a task that finished while it was down.
 """
 
 from __future__ import annotations
@@ -41,6 +48,7 @@ from services.bus.observability import (
 )
 from services.bus.runtime import (
     FifoSubscriber,
+    LivelinessWatcher,
     MessagePublisher,
     ShutdownFlag,
     declare_liveliness,
@@ -60,6 +68,30 @@ __all__ = ["SERVICE", "ServoMetrics", "add_arguments", "main", "run", "serve"]
 SERVICE = "servo"
 log = logging.getLogger("promptservo.servo")
 
+NEEDED_SERVICES = ("segmenter", "composer", "sim")
+"""Services a running task needs; their liveliness is watched. One never seen live is not
+counted missing (a real robot's driver need not be the sim; the stale-constraints watchdog
+still applies)."""
+
+
+class MissingServices:
+    """Since when each needed service has had no live instance (pure; fed what the watchers
+    see at each tick). Only a service seen live before counts: missing means vanished."""
+
+    def __init__(self) -> None:
+        self._since: dict[str, int] = {}
+        self._seen: set[str] = set()
+
+    def update(self, live: dict[str, bool], now_ns: int) -> dict[str, int]:
+        """``{service: missing since (ns)}`` for every service in ``live`` that is not."""
+        for name, alive in live.items():
+            if alive:
+                self._seen.add(name)
+                self._since.pop(name, None)
+            elif name in self._seen:
+                self._since.setdefault(name, now_ns)
+        return dict(self._since)
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--instance", default=None, help="instance id (default: servo-HOST-PID)")
@@ -69,6 +101,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=RunnerConfig.stale_hold_s,
         metavar="S",
         help="hold the arm when constraints are older than this (%(default)s s)",
+    )
+    parser.add_argument(
+        "--stale-hold-max",
+        type=float,
+        default=RunnerConfig.stale_hold_max_s,
+        metavar="S",
+        help="while the pipeline runs slower, hold after --hold-factor times its median "
+        "constraint interval, but at most this long (%(default)s s; = --stale-hold: fixed)",
+    )
+    parser.add_argument(
+        "--hold-factor",
+        type=float,
+        default=RunnerConfig.hold_factor,
+        metavar="K",
+        help="see --stale-hold-max (%(default)s)",
     )
     parser.add_argument(
         "--stale-fail",
@@ -97,7 +144,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="step only on frames showing the arm settled (robots streaming at their own rate)",
     )
 
-    parser.add_argument("--tick", type=float, default=0.1, help="watchdog period (0.1 s)")
+    parser.add_argument(
+        "--vanished-fail",
+        type=float,
+        default=RunnerConfig.vanished_fail_s,
+        metavar="S",
+        help="fail a running task when no segmenter or composer has been live this long "
+        "(%(default)s s)",
+    )
+    parser.add_argument("--tick", type=float, default=0.025, help="watchdog period (0.025 s)")
     parser.add_argument("--log-level", default="INFO", help="logging level (INFO)")
     add_bus_arguments(parser)
     add_observability_arguments(parser)
@@ -213,13 +268,14 @@ class _Shell:
 
     def learn_limits(self, robot: str) -> None:
         """Joint limits of ``robot`` from the ServiceInfo of the robot's driver (the sim serves
-        them), so commands are clamped and pinned joints left out as in the in-process loop.
+        them; only the sim's keys are asked, so no other identity can answer for it), so
+        commands are clamped and pinned joints left out as in the in-process loop.
         Asked once per robot, at its first task; without an answer the controller runs
         unclamped (the robot clips targets itself)."""
         if robot in self.limits_known:
             return
         self.limits_known.add(robot)
-        for info in query_info(self.session, None, timeout=0.5):  # type: ignore[arg-type]
+        for info in query_info(self.session, "sim", timeout=0.5):  # type: ignore[arg-type]
             lim = info.joint_limits.get(robot)
             if lim is not None:
                 try:
@@ -272,9 +328,12 @@ def run(args: argparse.Namespace, stop: ShutdownFlag | threading.Event) -> int:
     metrics = ServoMetrics(instance)
     config = RunnerConfig(
         stale_hold_s=args.stale_hold,
+        stale_hold_max_s=args.stale_hold_max,
+        hold_factor=args.hold_factor,
         stale_fail_s=args.stale_fail,
         gripper_timeout_s=args.gripper_timeout,
         settle=args.settle,
+        vanished_fail_s=args.vanished_fail,
     )
     controller = ControllerConfig(max_steps=args.max_steps)
     session = open_session(settings)
@@ -294,6 +353,18 @@ def run(args: argparse.Namespace, stop: ShutdownFlag | threading.Event) -> int:
         ),
     )
     token = declare_liveliness(session, SERVICE, instance)
+    needed = {name: LivelinessWatcher(session, name) for name in NEEDED_SERVICES}
+    missing = MissingServices()
+    gateways_before: list[frozenset[str]] = [frozenset()]
+    gateway_new = threading.Event()
+
+    def on_gateways(instances: frozenset[str]) -> None:
+        # a new token: a new gateway, or one that restarted with the same instance id
+        if instances - gateways_before[0]:
+            gateway_new.set()
+        gateways_before[0] = instances
+
+    gateways = LivelinessWatcher(session, "gateway", on_change=on_gateways)
     log.info("servo %s up (%s)", instance, settings.describe())
     next_tick = time.monotonic()
     exporter = None
@@ -322,12 +393,22 @@ def run(args: argparse.Namespace, stop: ShutdownFlag | threading.Event) -> int:
                 with failures.guard("constraints", f"constraints of {c.robot}"):
                     out = shell.runner(c.robot).on_constraints(c, time.time_ns())
                     shell.publish(c.robot, out)
+            if gateway_new.is_set():
+                gateway_new.clear()
+                now = time.time_ns()
+                for robot, runner in list(shell.runners.items()):
+                    recent = runner.recent_statuses(now)
+                    if recent:
+                        log.info("%s: a gateway appeared; re-publishing %d task status(es)",
+                                 robot, len(recent), extra=log_ids(robot))  # fmt: skip
+                        shell.publish(robot, Outputs(statuses=recent))
             if time.monotonic() >= next_tick:
                 next_tick = time.monotonic() + args.tick
                 now = time.time_ns()
+                gone = missing.update({n: bool(w.instances) for n, w in needed.items()}, now)
                 for robot, runner in list(shell.runners.items()):
                     with failures.guard("tick", f"tick of {robot}"):
-                        out = runner.tick(now)
+                        out = runner.tick(now, gone)
                         metrics.on_tick(robot, out)
                         shell.publish(robot, out)
             if not busy:
@@ -337,6 +418,8 @@ def run(args: argparse.Namespace, stop: ShutdownFlag | threading.Event) -> int:
         if exporter is not None:
             exporter.close()
         token.undeclare()
+        for closable in (gateways, *needed.values()):
+            closable.close()
         for closable in (tasks, joints, constraints, info, *shell.pubs.values()):
             closable.close()
         session.close()
