@@ -16,7 +16,7 @@ from services.sim.robot import SimRobot
 from services.sim.scenes import load_grasp_scene
 
 pytestmark = pytest.mark.timeout(300)
-SCENE = "seed:9"  # five yellow objects in the start view: tennis ball, lemon, banana, apple, pepper
+SCENE = "seed:8"  # in view: a green apple, a yellow lemon, a yellow pepper; three more out of view
 
 
 def gripper(robot: SimRobot, action: str) -> str | None:
@@ -42,11 +42,15 @@ def test_frames_are_stamped_when_their_state_was_reached() -> None:
 
 
 def test_a_non_finite_or_malformed_command_is_refused_not_applied() -> None:
+    from services.bus.messages import ContractError
+
     robot = SimRobot("robot-0", load_grasp_scene(SCENE), LoopConfig(), video=False)
     q = robot.physics.joint_angles()
-    for bad in ([np.nan, 0.0, 0.0], [np.inf, 0.0, 0.0], [0.0, 0.0]):
-        note = robot.apply(JointCommand(robot="robot-0", frame_id=0, q_target=np.array(bad)))
-        assert note is not None and "ignored" in note
+    for bad in ([np.nan, 0.0, 0.0], [np.inf, 0.0, 0.0]):  # never even a message
+        with pytest.raises(ContractError, match="finite"):
+            JointCommand(robot="robot-0", frame_id=0, q_target=np.array(bad))
+    note = robot.apply(JointCommand(robot="robot-0", frame_id=0, q_target=np.zeros(2)))
+    assert note is not None and "ignored" in note
     assert np.array_equal(robot.physics.joint_angles(), q)
 
 
