@@ -181,6 +181,17 @@ class TaskSummary(BaseModel):
         description="queued, probing, servoing, grasping, succeeded, failed or cancelled"
     )
     reason: str = Field(description="Why the task is in its state (set by the servo or gateway).")
+    grasped: str | None = Field(
+        default=None, description="The object held when a grasp task ended (the robot's name)."
+    )
+    referent: str | None = Field(
+        default=None,
+        description="The object the prompt refers to, when the robot's world can tell (the sim).",
+    )
+    correct: bool | None = Field(
+        default=None,
+        description="Whether the grasped object is the referent: true, false, or null (unknown).",
+    )
     step: int = Field(description="Servo steps taken so far.")
     error_norm: float | None = Field(description="Latest |e| (None before the first step).")
     cancel_requested: bool
@@ -199,6 +210,9 @@ class TaskSummary(BaseModel):
             "grasp": record.grasp,
             "state": record.state,
             "reason": record.reason,
+            "grasped": record.grasped,
+            "referent": record.referent,
+            "correct": record.correct,
             "step": record.step,
             "error_norm": record.error_norm,
             "cancel_requested": record.cancel_requested_ns is not None,

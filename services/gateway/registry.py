@@ -139,6 +139,12 @@ class TaskRecord:
     """When a gateway restart reloaded this task while it was active (None: never)."""
     events: tuple[TaskEvent, ...] = ()
     revision: int = 0
+    grasped: str | None = None
+    """The object the robot held when the grasp ended (its name for it)."""
+    referent: str | None = None
+    """The object the prompt refers to, when the robot's world can tell (a simulator)."""
+    correct: bool | None = None
+    """Whether ``grasped`` is the ``referent``; None while unknown."""
 
     @property
     def terminal(self) -> bool:
@@ -352,6 +358,9 @@ class TaskRegistry:
             }
             if status.error is not None:
                 changes["error"] = tuple(float(v) for v in status.error)
+            for name in ("grasped", "referent", "correct"):
+                if getattr(status, name) is not None:
+                    changes[name] = getattr(status, name)
             if record.acknowledged_ns is None:
                 changes["acknowledged_ns"] = now
             if record.started_ns is None and (status.state != "queued" or status.started_ns):

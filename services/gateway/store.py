@@ -47,7 +47,9 @@ __all__ = [
 
 log = logging.getLogger("promptservo.gateway")
 
-SCHEMA_VERSION: Final = 1
+SCHEMA_VERSION: Final = 2
+"""2 adds the honest grasp verdict (``grasped``, ``referent``, ``correct``); a version 1 file is
+migrated in place by adding those columns."""
 MEMORY: Final = ":memory:"
 RETRY_S: Final = 1.0
 """Pause before the writer retries a batch that failed to commit."""
@@ -73,6 +75,9 @@ _COLUMNS: Final = (
     "restored_ns",
     "events",
     "revision",
+    "grasped",
+    "referent",
+    "correct",
 )
 
 _SCHEMA: Final = """
@@ -97,7 +102,10 @@ CREATE TABLE IF NOT EXISTS tasks (
     cancel_requested_ns INTEGER,
     restored_ns INTEGER,
     events TEXT NOT NULL,               -- JSON list of [state, reason, at_ns]
-    revision INTEGER NOT NULL
+    revision INTEGER NOT NULL,
+    grasped TEXT,                       -- the object held at the end of a grasp, or NULL
+    referent TEXT,                      -- the object the prompt refers to, when known
+    correct INTEGER                     -- 1 / 0: grasped is the referent; NULL: unknown
 );
 CREATE INDEX IF NOT EXISTS tasks_by_robot ON tasks (robot, seq);
 """
@@ -149,6 +157,9 @@ def record_to_row(record: TaskRecord, max_history: int | None = None) -> tuple[A
         record.restored_ns,
         json.dumps([[e.state, e.reason, e.at_ns] for e in events]),
         record.revision,
+        record.grasped,
+        record.referent,
+        None if record.correct is None else int(record.correct),
     )
 
 
@@ -187,6 +198,9 @@ def record_from_row(row: sqlite3.Row | tuple[Any, ...]) -> TaskRecord:
             restored_ns=values["restored_ns"],
             events=events,
             revision=int(values["revision"]),
+            grasped=values["grasped"],
+            referent=values["referent"],
+            correct=None if values["correct"] is None else bool(values["correct"]),
         )
     except (ValueError, TypeError, KeyError) as exc:
         raise StoreError(f"stored task {values.get('id')!r} cannot be read: {exc}") from None
@@ -248,6 +262,14 @@ class TaskStore:
             ).fetchall()
             if version == 0 and not tables:
                 conn.executescript(_SCHEMA + f"PRAGMA user_version = {SCHEMA_VERSION};")
+            elif version == 1:
+                conn.executescript(
+                    "ALTER TABLE tasks ADD COLUMN grasped TEXT;"
+                    "ALTER TABLE tasks ADD COLUMN referent TEXT;"
+                    "ALTER TABLE tasks ADD COLUMN correct INTEGER;"
+                    f"PRAGMA user_version = {SCHEMA_VERSION};"
+                )
+                log.info("task database %s migrated from schema 1 to %d", where, SCHEMA_VERSION)
             elif version != SCHEMA_VERSION:
                 raise StoreError(
                     f"the {where} has schema version {version}; this gateway reads version "
