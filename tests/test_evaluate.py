@@ -277,3 +277,124 @@ def test_workspace_referent_regions_hold_the_referred_object_and_the_others() ->
         assert len(others) == len(ds.rendered(i // 2).view.object_masks) - 1
     with pytest.raises(ValueError, match="test splits only"):
         WorkspaceDataset(seed=3, n=2, size=64, train=True, progress=False).referent_regions(0)
+
+
+# ---- undefined per-sample scores, absent objects, held-out wordings -------------------------
+
+
+def test_undefined_scores_are_counted_not_averaged_and_match_pysodmetrics(capsys) -> None:
+    import py_sod_metrics
+
+    from services.segmenter.evaluate import GroupMeter
+    from services.segmenter.metrics import to_uint8
+
+    rng = np.random.default_rng(3)
+    size = 24
+    gts, preds = [], []
+    for k in range(5):
+        gt = np.zeros((size, size), bool)
+        if k == 2:
+            gt[:, -1] = True  # centroid on the last column: the reference S is undefined
+        else:
+            gt[3 + k : 12 + k, 4:15] = True
+        gts.append(gt)
+        preds.append(np.clip(gt * 0.7 + rng.random((size, size)) * 0.3, 0, 1))
+    meter = GroupMeter()
+    ref_sm = []
+    for p, g in zip(preds, gts, strict=True):
+        m = meter.step(p, g)
+        ref = py_sod_metrics.Smeasure()
+        ref.step(pred=to_uint8(p), gt=g.astype(np.uint8) * 255)
+        ref_value = float(ref.get_results()["sm"])
+        ref_sm.append(ref_value)
+        if np.isnan(ref_value):
+            assert np.isnan(m.sm)
+        else:
+            assert m.sm == pytest.approx(ref_value, abs=1e-10)
+    assert sum(np.isnan(ref_sm)) == 1
+    assert meter.undefined == {"sm": 1}
+    r = meter.results()
+    assert r["sm"] == pytest.approx(np.nanmean(ref_sm), abs=1e-10)
+    assert not any(isinstance(v, float) and np.isnan(v) for v in r.values())
+    # through the evaluator: the kind's Sm is finite and the note says what was left out
+    samples = [
+        Sample(np.zeros((size, size, 3), np.uint8), g, f"p{k}", "object", f"s/{k}")
+        for k, g in enumerate(gts)
+    ]
+
+    class Fixed:
+        def predict(self, images, prompts):
+            return [preds[int(p[1:])] for p in prompts]
+
+    ev = evaluate_segmenter(Fixed(), samples, progress=False)
+    assert ev.undefined == {"object": {"sm": 1}}
+    assert "nan" not in ev.table()
+    note = ev.undefined_note()
+    assert "sm: undefined for 1 of 5" in note and "over the 4 where it is defined" in note
+    assert ev.to_json()["undefined"] == {"object": {"sm": 1}}
+
+
+def test_absent_prompts_are_tallied_as_empty_maps_and_present_ones_as_found() -> None:
+    samples = pair_samples(3)
+    empty = np.zeros((24, 24), bool)
+    negs = [
+        Sample(samples[0].image, empty, f"the laptop {k}", "negative", f"n/{k}") for k in range(4)
+    ]
+
+    class Half:
+        """Oracle on positives; a confident blob on the first two negatives."""
+
+        def __init__(self) -> None:
+            self.oracle = Oracle(samples)
+
+        def predict(self, images, prompts):
+            out = []
+            for img, p in zip(images, prompts, strict=True):
+                if p.startswith("the laptop"):
+                    m = np.zeros((24, 24), np.float32)
+                    if p.endswith(("0", "1")):
+                        m[2:6, 2:6] = 0.9
+                    out.append(m)
+                else:
+                    out.append(self.oracle.predict([img], [p])[0])
+            return out
+
+    ev = evaluate_segmenter(Half(), [*samples, *negs], progress=False)
+    assert ev.absent["negative"] == {"n": 4, "empty_rate": 0.5}
+    assert ev.absent["object"]["found_rate"] == 1.0 and ev.absent["object"]["empty_rate"] == 0.0
+    assert ev.results["object"]["n"] == 3  # negatives stay out of the protocol's scores
+
+
+def test_workspace_heldout_and_absent_test_splits() -> None:
+    from services.segmenter.data.spec import SpecError, parse_spec
+    from services.segmenter.data.workspace import WorkspaceDataset
+
+    base = WorkspaceDataset(seed=3, n=3, size=64, split="test", train=False, progress=False)
+    held = WorkspaceDataset(
+        seed=3,
+        n=3,
+        size=64,
+        split="test",
+        train=False,
+        progress=False,
+        wording="heldout",
+        absent=True,
+    )
+    assert len(held) == 9 and "negative" in held.kinds
+    for k in range(3):
+        for which in range(2):
+            a, b = base[2 * k + which], held[3 * k + which]
+            assert a.kind == b.kind and a.source_id == b.source_id
+            assert np.array_equal(a.mask, b.mask) and a.prompt != b.prompt
+            assert held.referent_kind(3 * k + which) == base.referent_kind(2 * k + which)
+        neg = held[3 * k + 2]
+        assert neg.kind == "negative" and not neg.mask.any()
+    with pytest.raises(ValueError, match="absent"):
+        held.referent_kind(2)
+    spec = parse_spec("workspace:seed=1,n=2,split=test,wording=heldout,absent=1")
+    assert spec.wording == "heldout" and spec.absent == 1
+    for bad in ("absent=2", "wording=odd", "grammar=fancy"):
+        with pytest.raises(SpecError):
+            parse_spec(f"workspace:seed=1,n=2,{bad}")
+    with pytest.raises(ValueError):
+        WorkspaceDataset(seed=3, n=2, size=64, train=True, wording="heldout", progress=False)

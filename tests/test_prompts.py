@@ -214,3 +214,132 @@ def test_mask_for_objects_and_parts() -> None:
     assert np.array_equal(blade | handle, whole) and not (blade & handle).any()
     assert not mask_for(view, Referent(7)).any()
     assert not mask_for(view, None).any()
+
+
+# ---- the rich grammar and its held-out split ------------------------------------------------
+
+import re  # noqa: E402
+
+from services.world import grammar as G  # noqa: E402
+from services.world import prompts as P  # noqa: E402
+
+
+def _heldout_patterns() -> list[re.Pattern[str]]:
+    return [re.compile(rf"\b{re.escape(x.lower())}\b") for x in G.heldout_literals()]
+
+
+def test_every_heldout_entry_has_a_phrase_that_training_lacks() -> None:
+    lits = G.heldout_literals()
+    n_entries = (
+        len(G.OBJECT_FRAMES["heldout"])
+        + len(G.USAGE_FRAMES["heldout"])
+        + len(G.PART_FRAMES["heldout"])
+        + len(G.GRAB_FRAMES["heldout"])
+        + sum(len(v) for v in G.AFFORDANCE_FRAMES["heldout"].values())
+        + len(G.PREFIXES["heldout"])
+        + len(G.SUFFIXES["heldout"])
+        + len(G.ABSENT_NOUNS["heldout"])
+    )
+    assert len(lits) == n_entries
+    train = set(G.OBJECT_FRAMES["train"]) | set(G.PART_FRAMES["train"])
+    assert not train & (set(G.OBJECT_FRAMES["heldout"]) | set(G.PART_FRAMES["heldout"]))
+    assert not set(G.ABSENT_NOUNS["train"]) & set(G.ABSENT_NOUNS["heldout"])
+    assert set(G.AFFORDANCE_FRAMES["heldout"]) == set(G.AFFORDANCE_FRAMES["train"])
+
+
+def test_training_sampler_never_writes_a_heldout_wording() -> None:
+    pats = _heldout_patterns()
+    kinds: dict[str, int] = {}
+    n = 0
+    for seed in range(60):
+        scene = sample_scene(np.random.default_rng(seed))
+        for j in range(40):
+            ps = P.sample_rich_training_prompt(scene, np.random.default_rng([seed, j]), 0.3)
+            low = ps.prompt.lower()
+            hit = [p.pattern for p in pats if p.search(low)]
+            assert not hit, (ps.prompt, hit)
+            kinds[ps.kind] = kinds.get(ps.kind, 0) + 1
+            n += 1
+    assert n == 2400 and set(kinds) == {"object", "affordance", "negative"}
+    assert 0.2 < kinds["negative"] / n < 0.4
+
+
+def test_heldout_test_prompts_use_heldout_frames_and_keep_the_referent() -> None:
+    pats = _heldout_patterns()
+    for seed in range(3):
+        view, scene, _ = render_sample(np.random.default_rng(seed), (96, 96))
+        for obj in scene.objects:
+            try:
+                a, b = protocol_samples(scene, obj, np.random.default_rng(7), view=view)
+            except ValueError:
+                continue
+            h1, h2 = P.heldout_test_prompt_samples(scene, obj, np.random.default_rng(7), view=view)
+            assert (h1.referent, h2.referent) == (a.referent, b.referent)
+            assert (h1.kind, h2.kind) == ("object", "affordance")
+            for ps in (h1, h2):
+                assert any(p.search(ps.prompt.lower()) for p in pats), ps.prompt
+
+
+def test_rich_prompts_vary_surface_and_vocabulary() -> None:
+    seen = set()
+    scene = scene_of(("mug", "blue"), ("knife", "black"), ("banana", "yellow"))
+    for j in range(600):
+        ps = P.sample_rich_training_prompt(scene, np.random.default_rng(j), 0.0)
+        seen.add(ps.prompt)
+    text = "\n".join(seen)
+    assert len(seen) > 300
+    assert any(p.isupper() for p in seen) and any(p.endswith("!") for p in seen)
+    assert re.search(r"\b(please|could you|pls)\b", text, re.I)
+    assert re.search(r"coffee (mug|cup)|teacup|kitchen knife", text, re.I)
+    assert re.search(r"the thing you (cut|drink from)", text, re.I)
+
+
+def test_usages_are_offered_only_when_they_single_out_the_object() -> None:
+    scene = scene_of(("knife", "black"), ("scissors", "red"), ("mug", "blue"))
+    knife, _scissors, mug = scene.objects
+    assert "the thing you cut with" not in P._usages_for(knife, scene.objects)
+    assert "the thing you drink from" in P._usages_for(mug, scene.objects)
+    alone = scene_of(("knife", "black"), ("mug", "blue"))
+    assert "the thing you cut with" in P._usages_for(alone.objects[0], alone.objects)
+
+
+def test_relative_descriptions_follow_the_layout() -> None:
+    scene = scene_of(("apple", "red"), ("apple", "green"), ("mug", "blue"))
+    layout = {0: P.Placed(10, 50, 300), 1: P.Placed(60, 50, 100), 2: P.Placed(90, 50, 200)}
+    left = P.relative_descriptions(scene.objects[0], scene, layout, 100)
+    right = P.relative_descriptions(scene.objects[1], scene, layout, 100)
+    assert "the left apple" in left and "the biggest apple" in left
+    assert "the right apple" in right and "the smallest apple" in right
+    assert "the left apple" not in right and "the biggest apple" not in right
+    assert not set(left) & set(right)  # no phrase fits both apples
+    assert "the apple next to the mug" in right and "the apple next to the mug" not in left
+    # too close to call: no left/right
+    near = {0: P.Placed(50, 50, 100), 1: P.Placed(53, 50, 100), 2: P.Placed(90, 50, 200)}
+    close = P.relative_descriptions(scene.objects[0], scene, near, 100)
+    assert not {"the left apple", "the leftmost apple", "the apple on the left"} & set(close)
+
+
+def test_typos_spare_left_right_and_plurals_agree() -> None:
+    for j in range(200):
+        out = G.typo("the apple left of the rightmost mug", np.random.default_rng(j))
+        assert " left " in out and "rightmost" in out
+    assert G.pluralise("red knife") == "red knives"
+    assert G.pluralise("tennis ball") == "tennis balls"
+    assert G.pluralise("scissors") == "scissors"
+    assert G.typo("a b", np.random.default_rng(0)) == "a b"
+
+
+def test_absent_prompts_name_nothing_in_the_scene() -> None:
+    from services.world import KINDS
+
+    words = {n for k in KINDS.values() for n in (*k.nouns, *k.categories)}
+    for pool in G.ABSENT_NOUNS.values():
+        assert not set(pool) & words
+    scene = scene_of(("apple", "red"), ("mug", "blue"))
+    for j in range(200):
+        p = P.absent_prompt(scene, np.random.default_rng(j))
+        assert p is not None
+        low = p.lower()
+        assert not re.search(r"\bred apple\b|\bblue (mug|cup)\b", low), p
+    for j in range(50):
+        assert P.absent_test_prompt(scene, np.random.default_rng(j))

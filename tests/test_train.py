@@ -281,3 +281,78 @@ def test_float16_export_halves_the_weights_and_loads_as_float32(tmp_path: Path) 
     with torch.inference_mode():
         a, b = model(x, tok)[-1], loaded(x, tok)[-1]
     assert (a - b).abs().max() < 1e-2
+
+
+class GroupedSquares:
+    """Square images where each view has both a red and a blue prompt (``prompt_group``)."""
+
+    def __init__(self, n: int) -> None:
+        self.items = square_samples(2 * n)
+
+    def __len__(self) -> int:
+        return len(self.items) // 2
+
+    def __getitem__(self, i: int) -> Sample:
+        return self.items[2 * i]
+
+    def set_epoch(self, epoch: int) -> None:
+        pass
+
+    def prompt_group(self, i: int, count: int) -> list[Sample]:
+        a = self.items[2 * i]
+        other = "blue" if "red" in a.prompt else "red"
+        # the same image, the other square: its mask from the image's colour
+        colour = np.array(COLOURS[other])
+        m = np.all(a.image == colour, axis=-1)
+        b = Sample(a.image, m, f"the {other} square", "object", a.source_id)
+        return [a, b][:count] + [a] * max(0, count - 2)
+
+
+def test_dense_batches_share_one_image_forward_and_equal_separate_ones() -> None:
+    from services.segmenter.train.loop import LogitsModule
+
+    torch.manual_seed(0)
+    model = build_model("clipunetr", "tabletop-micro", finetune=True, input_size=32)
+    mcfg = model.config
+    kw = dict(size=32, mean=mcfg.mean, std=mcfg.std, tokenizer=Tokenizer(16), augment=None)
+    dense = SegmentationDataset(GroupedSquares(3), prompts_per_view=2, **kw)
+    batch = collate([dense[i] for i in range(3)])
+    assert batch.images.shape[0] == 3 and batch.tokens.shape[0] == 6 and batch.per_view == 2
+    assert batch.masks.shape == (6, 1, 32, 32) and len(batch.kinds) == 6
+    assert not torch.equal(batch.masks[0], batch.masks[1])  # two referents of one view
+    calls = []
+    hook = model.backbone.register_forward_hook(lambda *a: calls.append(1))
+    net = LogitsModule(model).eval()
+    with torch.no_grad():
+        shared = net(batch.images, batch.tokens)[-1]
+        assert len(calls) <= 2  # the image tower ran on 3 images, not 6
+        separate = model.forward_logits(batch.images.repeat_interleave(2, 0), batch.tokens)[-1]
+    hook.remove()
+    assert torch.allclose(shared, separate, atol=1e-4)
+    with pytest.raises(ValueError, match="whole number"):
+        net(batch.images, batch.tokens[:5])
+    with pytest.raises(ValueError, match="prompt_group"):
+        SegmentationDataset(square_samples(2), prompts_per_view=2, **kw)
+
+
+def test_freeze_image_trains_only_the_text_tower_in_the_backbone(tmp_path: Path) -> None:
+    from services.segmenter.train.text_warmup import text_tower_parameters
+
+    cfg = tiny_config(tmp_path, freeze_image=True, prompts_per_view=2, steps=2, batch_size=2)
+    torch.manual_seed(0)
+    before = build_model("clipunetr", "tabletop-micro", finetune=True, input_size=32)
+    out = train(cfg, train_data=GroupedSquares(4))
+    model = out["model"]
+    text = {id(p) for p in text_tower_parameters(model.backbone.clip)}
+    moved_text = moved_image = 0
+    for (name, p), q in zip(
+        model.backbone.named_parameters(), before.backbone.parameters(), strict=True
+    ):
+        changed = not torch.equal(p.detach(), q.detach())
+        if id(p) in text:
+            moved_text += changed
+        else:
+            moved_image += changed
+            assert not p.requires_grad, name
+    assert moved_image == 0 and moved_text > 0
+    assert cfg.effective_batch() == 4

@@ -103,6 +103,12 @@ def _register_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--steps", type=int, default=1000, help="optimiser steps (default 1000)")
     p.add_argument("--batch-size", type=int, default=16, help="micro-batch per process")
     p.add_argument("--accum", type=int, default=1, help="micro-batches per optimiser step")
+    p.add_argument(
+        "--prompts-per-view",
+        type=int,
+        default=1,
+        help="dense supervision: prompts per view per step, one image forward (workspace; 1)",
+    )
     p.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (1e-3)")
     p.add_argument("--lr-min", type=float, default=1e-4, help="final cosine rate (1e-4)")
     p.add_argument("--warmup", type=int, default=0, help="linear warm-up steps (0)")
@@ -159,6 +165,11 @@ def _register_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--text-warmup-lr", type=float, default=1e-3, help="its peak rate (1e-3)")
     p.add_argument(
         "--freeze-text", action="store_true", help="hold the text tower fixed while training"
+    )
+    p.add_argument(
+        "--freeze-image",
+        action="store_true",
+        help="hold the image tower fixed (with --finetune only the text tower trains)",
     )
     p.set_defaults(func=_train)
 

@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from services.segmenter.metrics import RESULT_KEYS, SODMetrics, format_table
+from services.segmenter.metrics import RESULT_KEYS, ImageMetrics, SODMetrics, format_table
 
 SCORED_KINDS: tuple[str, ...] = ("object", "affordance")
 TABLE_KEYS: tuple[str, ...] = ("mae", "sm", "wfm", "maxf")
@@ -69,6 +69,65 @@ def locate(
     return max(counts, key=lambda k: counts[k])
 
 
+#: The per-sample scalars whose group value is a plain mean over samples, and so can skip the
+#: samples where the reference definition is undefined (NaN).
+PER_SAMPLE_KEYS: tuple[str, ...] = ("mae", "sm", "wfm", "adpf", "adpe")
+
+
+def _scalars(m: ImageMetrics) -> dict[str, float]:
+    return {
+        "mae": m.mae,
+        "sm": m.sm,
+        "wfm": m.wfm,
+        "adpf": m.fm.adaptive,
+        "adpe": m.em.adaptive,
+    }
+
+
+class GroupMeter:
+    """A group's metrics where undefined per-sample scores are counted, not averaged in.
+
+    Each sample is scored by :class:`SODMetrics` (the PySODMetrics values, unchanged); the group
+    value of a per-sample metric (:data:`PER_SAMPLE_KEYS`) is then the mean over the samples
+    where it is defined, and :attr:`undefined` counts the others per metric. PySODMetrics itself
+    would return NaN for the whole group as soon as one sample's S-measure is undefined (a mask
+    whose centroid lies on the last row or column leaves an empty quadrant), which says nothing
+    about the other samples. The curve metrics (maxF, meanF, maxE, meanE) are finite for every
+    sample and stay PySODMetrics' averaged curves.
+    """
+
+    def __init__(self) -> None:
+        self.meter = SODMetrics()
+        self.values: dict[str, list[float]] = {k: [] for k in PER_SAMPLE_KEYS}
+
+    def __len__(self) -> int:
+        return len(self.meter)
+
+    def step(self, pred: np.ndarray, gt: np.ndarray) -> ImageMetrics:
+        m = self.meter.step(pred, gt)
+        for k, v in _scalars(m).items():
+            self.values[k].append(float(v))
+        return m
+
+    @property
+    def undefined(self) -> dict[str, int]:
+        """Per metric, how many samples have an undefined (NaN) value; only non-zero counts."""
+        out = {
+            k: int(np.isnan(np.asarray(v, dtype=np.float64)).sum()) for k, v in self.values.items()
+        }
+        return {k: n for k, n in out.items() if n}
+
+    def results(self) -> dict[str, float]:
+        """The keys of :meth:`SODMetrics.results`; a per-sample metric is its mean over the
+        samples where it is defined (NaN only when it is defined for none)."""
+        out = self.meter.results()
+        for k, v in self.values.items():
+            arr = np.asarray(v, dtype=np.float64)
+            ok = arr[~np.isnan(arr)]
+            out[k] = float(np.mean(ok)) if ok.size else float("nan")
+        return out
+
+
 @dataclass
 class Example:
     """One prediction kept for the qualitative figure."""
@@ -92,6 +151,24 @@ class Evaluation:
     #: Per group ("all" without groups), per prompt kind: how many predictions :func:`locate`
     #: puts in each of :data:`LOCATIONS`.
     grounding: dict[str, dict[str, dict[str, int]]] = field(default_factory=dict)
+    #: Per prompt kind, per metric: how many predictions have an undefined score (left out of
+    #: that metric's mean). Only kinds and metrics with at least one.
+    undefined: dict[str, dict[str, int]] = field(default_factory=dict)
+    #: Absent-object prompts (negative samples) and present-object ones: see :func:`absent_report`.
+    absent: dict[str, Any] = field(default_factory=dict)
+
+    def undefined_note(self) -> str:
+        """One line per (prompt kind, metric) with undefined per-sample scores, or ''."""
+        lines = []
+        for kind, counts in self.undefined.items():
+            n = int(self.results[kind]["n"])
+            for key, c in counts.items():
+                lines.append(
+                    f"note: {kind} {key}: undefined for {c} of {n} predictions (e.g. a mask whose "
+                    f"centroid lies on the image border, where PySODMetrics' S is NaN); the mean "
+                    f"is over the {n - c} where it is defined"
+                )
+        return "\n".join(lines)
 
     def table(self) -> str:
         rows = {k: self.results[k] for k in ("overall", *SCORED_KINDS) if k in self.results}
@@ -147,7 +224,41 @@ class Evaluation:
             }
         if self.grounding:
             payload["grounding"] = self.grounding
+        if self.undefined:
+            payload["undefined"] = self.undefined
+        if self.absent:
+            payload["absent"] = self.absent
         return payload
+
+
+EMPTY_THRESHOLD = 0.5
+
+
+def is_empty(pred: np.ndarray, threshold: float = EMPTY_THRESHOLD) -> bool:
+    """No pixel reaches ``threshold``: the map says "not here" (what the servo stops on)."""
+    return not bool((np.asarray(pred) >= threshold).any())
+
+
+def is_found(pred: np.ndarray, target: np.ndarray, threshold: float = EMPTY_THRESHOLD) -> bool:
+    """The map is not empty and at least half of its confident pixels lie on the target."""
+    sel = np.asarray(pred) >= threshold
+    total = int(sel.sum())
+    return total > 0 and 2 * int((sel & target.astype(bool)).sum()) >= total
+
+
+def absent_report(tally: dict[str, list[int]]) -> dict[str, Any]:
+    """Rates from per-kind counts ``[n, empty, found]``: ``negative`` holds absent-object prompts
+    (``empty_rate``: share of empty maps, the right answer), the positive kinds hold
+    ``found_rate`` (:func:`is_found`) and ``empty_rate`` (maps that miss a present object)."""
+    out: dict[str, Any] = {}
+    for kind, (n, empty, found) in tally.items():
+        if not n:
+            continue
+        row: dict[str, Any] = {"n": n, "empty_rate": empty / n}
+        if kind != "negative":
+            row["found_rate"] = found / n
+        out[kind] = row
+    return out
 
 
 def combine(per_kind: dict[str, dict[str, float]]) -> dict[str, float]:
@@ -181,15 +292,20 @@ def evaluate_segmenter(
     also scored on its own, into ``Evaluation.groups``. ``regions_of(i)`` gives sample i's
     referred object's mask and the other objects' (the workspace's ``referent_regions``): each
     prediction is then :func:`locate` d and tallied into ``Evaluation.grounding``.
-    Negative samples (if any) are not part of the paper's protocol and are skipped.
+    Negative samples (absent-object prompts, empty ground truth) are not part of the paper's
+    protocol: they are predicted and only tallied into ``Evaluation.absent`` (the share of empty
+    maps), beside the present objects' found and empty rates (:func:`absent_report`).
+    Per-sample scores the reference leaves undefined are counted in ``Evaluation.undefined`` and
+    left out of their group's mean (:class:`GroupMeter`).
     """
     from tqdm import tqdm
 
     n = len(samples) if limit is None else min(limit, len(samples))
     if n == 0:
         raise ValueError("the test set is empty")
-    meters: dict[str, SODMetrics] = {}
-    group_meters: dict[str, dict[str, SODMetrics]] = {}
+    meters: dict[str, GroupMeter] = {}
+    group_meters: dict[str, dict[str, GroupMeter]] = {}
+    tally: dict[str, list[int]] = {}
     grounding: dict[str, dict[str, dict[str, int]]] = {}
     examples: list[Example] = []
     start = time.perf_counter()
@@ -197,16 +313,22 @@ def evaluate_segmenter(
     with bar:
         for lo in range(0, n, batch_size):
             indexed = [(i, samples[i]) for i in range(lo, min(n, lo + batch_size))]
-            indexed = [(i, s) for i, s in indexed if s.kind in SCORED_KINDS]
+            indexed = [(i, s) for i, s in indexed if s.kind in (*SCORED_KINDS, "negative")]
             batch = [s for _, s in indexed]
             if batch:
                 preds = segmenter.predict([s.image for s in batch], [s.prompt for s in batch])
                 for (i, s), p in zip(indexed, preds, strict=True):
-                    meters.setdefault(s.kind, SODMetrics()).step(p, s.mask)
+                    t = tally.setdefault(s.kind, [0, 0, 0])
+                    t[0] += 1
+                    t[1] += is_empty(p)
+                    if s.kind == "negative":
+                        continue
+                    t[2] += is_found(p, s.mask)
+                    meters.setdefault(s.kind, GroupMeter()).step(p, s.mask)
                     group = group_of(i) if group_of is not None else "all"
                     if group_of is not None:
                         g = group_meters.setdefault(group, {})
-                        g.setdefault(s.kind, SODMetrics()).step(p, s.mask)
+                        g.setdefault(s.kind, GroupMeter()).step(p, s.mask)
                     if regions_of is not None:
                         where = locate(p, s.mask, *regions_of(i))
                         tally = grounding.setdefault(group, {})
@@ -218,12 +340,15 @@ def evaluate_segmenter(
     if not meters:
         raise ValueError("no object or affordance samples to score in the test set")
     per_kind = {k: meters[k].results() for k in SCORED_KINDS if k in meters}
+    undefined = {k: u for k in SCORED_KINDS if k in meters and (u := meters[k].undefined)}
     results = {"overall": combine(per_kind), **per_kind}
     groups: dict[str, dict[str, dict[str, float]]] = {}
     for name, gm in group_meters.items():
         g = {k: gm[k].results() for k in SCORED_KINDS if k in gm}
         groups[name] = {"overall": combine(g), **g}
-    return Evaluation(results, examples, time.perf_counter() - start, groups, grounding)
+    seconds = time.perf_counter() - start
+    absent = absent_report(tally) if "negative" in tally else {}
+    return Evaluation(results, examples, seconds, groups, grounding, undefined, absent)
 
 
 def save_figure(examples: Sequence[Example], path: str | Path, title: str = "") -> Path:
@@ -330,12 +455,13 @@ def run_evaluate_command(args: argparse.Namespace) -> int:
         f"overall = mean of the object and affordance scores; {ev.results['overall']['n']} "
         f"predictions in {ev.seconds:.1f} s"
     )
-    if any(isinstance(v, float) and math.isnan(v) for r in ev.results.values() for v in r.values()):
-        print(
-            "note: nan = some ground truth makes the reference metric undefined (e.g. a mask "
-            "whose centroid lies on the image border leaves an empty S-measure quadrant, as in "
-            "PySODMetrics); render the test split larger (size=) to avoid such masks"
-        )
+    if ev.undefined:
+        print(ev.undefined_note())
+    if ev.absent:
+        print("\nabsent-object prompts (negative) and present objects, maps at >= 0.5:")
+        for kind, row in ev.absent.items():
+            found = f", found {100 * row['found_rate']:.1f} %" if "found_rate" in row else ""
+            print(f"  {kind:<11} n {row['n']:>4}: empty {100 * row['empty_rate']:.1f} %{found}")
     if args.json:
         out = Path(args.json)
         out.parent.mkdir(parents=True, exist_ok=True)

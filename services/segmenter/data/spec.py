@@ -2,7 +2,8 @@
 
 Forms (options after the first part are ``key=value``, in any order)::
 
-    workspace:seed=S,n=N[,size=224][,split=train|test][,p_negative=0.2]
+    workspace:seed=S,n=N[,size=224][,split=train|test][,p_negative=0.2][,grammar=basic|rich]
+              [,wording=template|heldout][,absent=0|1][,fresh=0|1]
     phrasecut:ROOT[,split=train|val|test|miniv][,p_negative=0.2][,p_template=0.5]
     umd:ROOT[,split=train|val|test|all][,protocol=category|novel][,stride=1][,p_negative=0.2]
 
@@ -26,7 +27,8 @@ WORKSPACE_SPLITS: tuple[str, ...] = ("train", "test")
 
 VALID_FORMS = (
     "valid data specs:\n"
-    "  workspace:seed=S,n=N[,size=224][,split=train|test][,p_negative=0.2]\n"
+    "  workspace:seed=S,n=N[,size=224][,split=train|test][,p_negative=0.2]"
+    "[,grammar=basic|rich][,wording=template|heldout][,absent=0|1][,fresh=0|1]\n"
     "  phrasecut:ROOT[,split=train|val|test|miniv][,p_negative=0.2][,p_template=0.5]\n"
     "  umd:ROOT[,split=train|val|test|all][,protocol=category|novel][,stride=1]"
     "[,p_negative=0.2]"
@@ -51,6 +53,10 @@ class WorkspaceSpec:
     size: int = 224
     split: str = "train"
     p_negative: float = 0.2
+    grammar: str = "basic"
+    wording: str = "template"
+    absent: int = 0
+    fresh: int = 0
 
 
 @dataclass(frozen=True)
@@ -83,11 +89,14 @@ _SCHEMES: dict[str, type[WorkspaceSpec] | type[PhraseCutSpec] | type[UMDSpec]] =
 }
 _CHOICES: dict[str, tuple[str, ...]] = {
     "workspace.split": WORKSPACE_SPLITS,
+    "workspace.grammar": ("basic", "rich"),
+    "workspace.wording": ("template", "heldout"),
     "phrasecut.split": PHRASECUT_SPLITS,
     "umd.split": UMD_SPLITS,
     "umd.protocol": tuple(UMD_PROTOCOLS),
 }
 _MIN_INT = {"n": 1, "size": 16, "stride": 1, "seed": 0}
+_MAX_INT = {"absent": 1, "fresh": 1}  # flags
 
 
 def _convert(spec: str, scheme: str, key: str, raw: str, annotation: Any) -> Any:
@@ -100,6 +109,8 @@ def _convert(spec: str, scheme: str, key: str, raw: str, annotation: Any) -> Any
         lo = _MIN_INT.get(key, 0)
         if value < lo:
             raise SpecError(spec, f"{where} must be >= {lo}")
+        if key in _MAX_INT and value > _MAX_INT[key]:
+            raise SpecError(spec, f"{where} is a flag: 0 or 1")
         return value
     if annotation in (float, "float"):
         try:
@@ -193,6 +204,10 @@ def open_dataset(
             prompt_seed=seed,
             cache=cache,
             progress=progress,
+            grammar=parsed.grammar,
+            wording=parsed.wording,
+            absent=bool(parsed.absent),
+            fresh=bool(parsed.fresh),
         )
     if cache is not None:
         raise ValueError("cache applies to workspace specs only (real images are read as is)")

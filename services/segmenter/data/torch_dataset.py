@@ -7,6 +7,11 @@ Augmentation is deterministic per (seed, epoch, index), like the loaders' prompt
 A horizontal flip mirrors "left" and "right": by default the prompt's left/right words are
 swapped so the mask stays correct (``flip_lr_prompts="swap"``); ``"skip"`` leaves such
 samples unflipped instead.
+
+Dense supervision: with ``prompts_per_view=K`` each item holds one image and K prompts about it
+(tokens (K, L), masks (K, 1, H, W)), drawn by the wrapped dataset's ``prompt_group``; the batch
+then carries B images and B*K prompts, and the training loop runs the image tower once per
+image for all K (:class:`~services.segmenter.train.loop.LogitsModule`).
 """
 
 from __future__ import annotations
@@ -60,9 +65,10 @@ class Item(NamedTuple):
 
 class Batch(NamedTuple):
     images: torch.Tensor  # (B, 3, H, W) float32
-    tokens: torch.Tensor  # (B, L) int64
-    masks: torch.Tensor  # (B, 1, H, W) float32
+    tokens: torch.Tensor  # (B*K, L) int64, K = per_view prompts per image
+    masks: torch.Tensor  # (B*K, 1, H, W) float32
     kinds: list[str]
+    per_view: int = 1
 
 
 def _size_hw(size: int | tuple[int, int]) -> tuple[int, int]:
@@ -130,7 +136,16 @@ class SegmentationDataset(Dataset[Item]):
         tokenizer: Tokenizer,
         augment: Augment | None = None,
         seed: int = 0,
+        prompts_per_view: int = 1,
     ) -> None:
+        if prompts_per_view < 1:
+            raise ValueError(f"prompts_per_view must be >= 1, got {prompts_per_view}")
+        if prompts_per_view > 1 and not hasattr(samples, "prompt_group"):
+            raise ValueError(
+                f"prompts_per_view={prompts_per_view} needs a dataset with prompt_group(index, "
+                f"count) (the workspace); {type(samples).__name__} has none"
+            )
+        self.prompts_per_view = int(prompts_per_view)
         self.samples = samples
         self.size = _size_hw(size)
         self.mean, self.std = tuple(float(v) for v in mean), tuple(float(v) for v in std)
@@ -161,8 +176,13 @@ class SegmentationDataset(Dataset[Item]):
 
     def __getitem__(self, index: int) -> Item:
         i = check_index(index, len(self), "SegmentationDataset")
-        sample = self.samples[i]
-        image, mask, prompt = sample.image, sample.mask, sample.prompt
+        if self.prompts_per_view > 1:
+            group = list(self.samples.prompt_group(i, self.prompts_per_view))  # type: ignore[union-attr]
+        else:
+            group = [self.samples[i]]
+        image = group[0].image
+        masks = [s.mask for s in group]
+        prompts = [s.prompt for s in group]
         x: torch.Tensor
         aug = self.augment
         if aug is None:
@@ -170,26 +190,51 @@ class SegmentationDataset(Dataset[Item]):
         else:
             rng = access_rng(self.name, self.seed, self.epoch, i)
             if rng.random() < aug.hflip:
-                lr = has_left_right(prompt)
-                if not (lr and aug.flip_lr_prompts == "skip"):
-                    image, mask = image[:, ::-1], mask[:, ::-1]
-                    prompt = swap_left_right(prompt) if lr else prompt
+                lr = [has_left_right(p) for p in prompts]
+                if not (any(lr) and aug.flip_lr_prompts == "skip"):
+                    image = image[:, ::-1]
+                    masks = [m[:, ::-1] for m in masks]
+                    prompts = [
+                        swap_left_right(p) if f else p for p, f in zip(prompts, lr, strict=True)
+                    ]
             x = colour_jitter(resize_image(image, self.size), aug, rng)
+        if self.prompts_per_view == 1:
+            return Item(
+                image=normalise(x, self.mean, self.std),
+                tokens=self.tokenize(prompts[0]),
+                mask=resize_mask(masks[0], self.size),
+                kind=group[0].kind,
+            )
         return Item(
             image=normalise(x, self.mean, self.std),
-            tokens=self.tokenize(prompt),
-            mask=resize_mask(mask, self.size),
-            kind=sample.kind,
+            tokens=torch.stack([self.tokenize(p) for p in prompts]),
+            mask=torch.stack([resize_mask(m, self.size) for m in masks]),
+            kind=",".join(s.kind for s in group),
         )
 
 
 def collate(items: Sequence[Item]) -> Batch:
-    """Stack items into a batch (use as a ``DataLoader``'s ``collate_fn``)."""
+    """Stack items into a batch (use as a ``DataLoader``'s ``collate_fn``); items of K prompts
+    per image (2-D tokens) give B images and B*K prompts, image-major."""
     if not items:
         raise ValueError("cannot collate an empty batch")
-    lengths = {int(it.tokens.shape[0]) for it in items}
+    lengths = {int(it.tokens.shape[-1]) for it in items}
     if len(lengths) != 1:
         raise ValueError(f"token lengths differ within a batch: {sorted(lengths)}")
+    dims = {it.tokens.ndim for it in items}
+    if dims == {2}:
+        per_view = {int(it.tokens.shape[0]) for it in items}
+        if len(per_view) != 1:
+            raise ValueError(f"prompts per image differ within a batch: {sorted(per_view)}")
+        return Batch(
+            images=torch.stack([it.image for it in items]),
+            tokens=torch.cat([it.tokens for it in items]).long(),
+            masks=torch.cat([it.mask for it in items]),
+            kinds=[k for it in items for k in it.kind.split(",")],
+            per_view=per_view.pop(),
+        )
+    if dims != {1}:
+        raise ValueError("items mix single prompts and prompt groups")
     return Batch(
         images=torch.stack([it.image for it in items]),
         tokens=torch.stack([it.tokens for it in items]).long(),

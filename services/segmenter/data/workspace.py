@@ -51,6 +51,7 @@ from services.world import (
     scene_to_json,
     test_prompt_samples,
 )
+from services.world import prompts as world_prompts
 
 WORKSPACE_SPLITS: dict[str, int] = {"train": 0, "test": 1}
 RENDER_FORMAT = 1
@@ -142,12 +143,20 @@ def _render_job(args: tuple[int, str, int, int, float]) -> tuple[int, RenderedVi
     return index, render_index(seed, split, index, size, effects_strength=strength)
 
 
+#: World modules that write prompts or resolve them, not pixels: left out of the cache key, so
+#: a richer grammar keeps the rendered views.
+NOT_RENDERING: frozenset[str] = frozenset({"prompts.py", "grammar.py", "referent.py"})
+
+
 def world_fingerprint() -> str:
-    """A hash of the world package's source: part of the cache key, so renders never go stale."""
+    """A hash of the world package's rendering source: part of the cache key, so renders never
+    go stale (the prompt modules, :data:`NOT_RENDERING`, do not change a view)."""
     import services.world as world
 
     h = hashlib.blake2b(digest_size=8)
     for path in sorted(Path(world.__file__).parent.glob("*.py")):
+        if path.name in NOT_RENDERING:
+            continue
         h.update(path.name.encode())
         h.update(path.read_bytes())
     return h.hexdigest()
@@ -269,6 +278,10 @@ class WorkspaceDataset:
         cache: str | Path | None = None,
         progress: bool = True,
         effects_strength: float = 1.0,
+        grammar: str = "basic",
+        wording: str = "template",
+        absent: bool = False,
+        fresh: bool = False,
     ) -> None:
         if split not in WORKSPACE_SPLITS:
             raise ValueError(f"workspace split {split!r} is not one of {tuple(WORKSPACE_SPLITS)}")
@@ -276,6 +289,19 @@ class WorkspaceDataset:
             raise ValueError(f"workspace needs n >= 1 and size >= 16, got n={n}, size={size}")
         if not 0.0 <= p_negative <= 1.0:
             raise ValueError(f"p_negative must be in [0, 1], got {p_negative}")
+        if grammar not in world_prompts.GRAMMARS:
+            raise ValueError(f"grammar must be one of {world_prompts.GRAMMARS}, got {grammar!r}")
+        if wording not in ("template", "heldout"):
+            raise ValueError(f"wording must be 'template' or 'heldout', got {wording!r}")
+        if fresh and not train:
+            raise ValueError("fresh=1 (a new view every access) is for training splits only")
+        if (absent or wording != "template") and train:
+            raise ValueError(
+                "wording= and absent= shape the test protocol: use them with train=False"
+            )
+        self.grammar, self.wording, self.absent, self.fresh = grammar, wording, absent, fresh
+        #: Test samples per view: object, affordance, and with ``absent`` an absent-object one.
+        self.per_view = 3 if absent else 2
         self.seed, self.n, self.size, self.split = seed, n, size, split
         self.train, self.prompt_seed = train, prompt_seed
         self.p_negative = p_negative if train else 0.0
@@ -304,12 +330,12 @@ class WorkspaceDataset:
 
     @property
     def kinds(self) -> tuple[str, ...]:
-        if self.train and self.p_negative > 0:
+        if (self.train and self.p_negative > 0) or self.absent:
             return ("object", "affordance", "negative")
         return ("object", "affordance")
 
     def __len__(self) -> int:
-        return self.n if self.train else 2 * self.n
+        return self.n if self.train else self.per_view * self.n
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = int(epoch)
@@ -363,8 +389,10 @@ class WorkspaceDataset:
         if self.train:
             raise ValueError(f"{what} is defined for test splits only (train=False)")
         i = check_index(index, len(self), "workspace")
-        rv = self.rendered(i // 2)
-        return rv, self._test_referent(i // 2, rv)[1]
+        if i % self.per_view == 2:
+            raise ValueError(f"{what}: sample {index} is an absent-object prompt (no referent)")
+        rv = self.rendered(i // self.per_view)
+        return rv, self._test_referent(i // self.per_view, rv)[1]
 
     def referent_kind(self, index: int) -> str:
         """The object kind ("marker", "mug", ...) test sample ``index`` refers to.
@@ -388,20 +416,63 @@ class WorkspaceDataset:
         others = [m for oid, m in masks.items() if oid != referent]
         return masks.get(referent, np.zeros((h, w), bool)), others
 
+    def prompt_group(self, index: int, count: int) -> list[Sample]:
+        """``count`` training samples of view ``index`` (this epoch's): the first is
+        ``self[index]``, the others further prompts drawn independently for the same view, so
+        one image forward can supervise several referents (dense supervision)."""
+        if not self.train:
+            raise ValueError("prompt_group is for training splits (the test protocol is fixed)")
+        k = check_index(index, len(self), "workspace")
+        rv = self._train_view(k)  # rendered once for all of them (fresh=1)
+        source_id = self._train_source(k)
+        out = []
+        for j in range(count):
+            name = self._rng_name if j == 0 else f"{self._rng_name}/{j}"
+            rng = access_rng(name, self.prompt_seed, self.epoch, k)
+            out.append(self._train_sample(rv, rng, source_id))
+        return out
+
+    def _train_source(self, k: int) -> str:
+        view_k = self.epoch * self.n + k if self.fresh else k
+        return f"workspace/{self.split}/{self.seed}/{view_k}"
+
+    def _train_view(self, k: int) -> RenderedView:
+        if self.fresh:
+            # Data without end: access (epoch, k) renders view epoch * n + k, never seen before.
+            view_k = self.epoch * self.n + k
+            return render_index(
+                self.seed, self.split, view_k, self.size, effects_strength=self.effects_strength
+            )
+        return self.rendered(k)
+
+    def _train_sample(self, rv: RenderedView, rng: np.random.Generator, source_id: str) -> Sample:
+        sampler = (
+            world_prompts.sample_rich_training_prompt
+            if self.grammar == "rich"
+            else sample_training_prompt
+        )
+        ps = sampler(rv.scene, rng, self.p_negative, view=rv.view, min_pixels=self.min_pixels)
+        return Sample(rv.view.image, mask_for(rv.view, ps.referent), ps.prompt, ps.kind, source_id)
+
     def __getitem__(self, index: int) -> Sample:
         i = check_index(index, len(self), "workspace")
-        k, which = (i, 0) if self.train else divmod(i, 2)
+        k, which = (i, 0) if self.train else divmod(i, self.per_view)
+        if self.train:
+            rng = access_rng(self._rng_name, self.prompt_seed, self.epoch, k)
+            return self._train_sample(self._train_view(k), rng, self._train_source(k))
         rv = self.rendered(k)
         image = rv.view.image
         source_id = f"workspace/{self.split}/{self.seed}/{k}"
-        if self.train:
-            rng = access_rng(self._rng_name, self.prompt_seed, self.epoch, k)
-            ps = sample_training_prompt(
-                rv.scene, rng, self.p_negative, view=rv.view, min_pixels=self.min_pixels
-            )
-            return Sample(image, mask_for(rv.view, ps.referent), ps.prompt, ps.kind, source_id)
+        if which == 2:
+            rng = access_rng(self._rng_name + "/absent", self.prompt_seed, 0, k)
+            prompt = world_prompts.absent_test_prompt(rv.scene, rng)
+            h, w = rv.view.labels.shape
+            return Sample(image, np.zeros((h, w), bool), prompt, "negative", f"{source_id}/absent")
         rng, referent = self._test_referent(k, rv)
-        pair = test_prompt_samples(rv.scene, referent, rng, view=rv.view)
+        if self.wording == "heldout":
+            pair = world_prompts.heldout_test_prompt_samples(rv.scene, referent, rng, view=rv.view)
+        else:
+            pair = test_prompt_samples(rv.scene, referent, rng, view=rv.view)
         ps = pair[which]
         return Sample(
             image, mask_for(rv.view, ps.referent), ps.prompt, ps.kind, f"{source_id}/{referent}"

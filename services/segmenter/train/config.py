@@ -54,6 +54,10 @@ class TrainConfig:
     text_warmup: int = 0
     text_warmup_lr: float = 1e-3
     freeze_text: bool = False
+    #: Dense supervision: prompts per training view, sharing one image forward (1: off).
+    prompts_per_view: int = 1
+    #: Hold the image tower fixed (with --finetune: only the text tower trains in the backbone).
+    freeze_image: bool = False
 
     def __post_init__(self) -> None:
         checks = [
@@ -70,6 +74,10 @@ class TrainConfig:
             (self.seed >= 0, f"--seed must be >= 0, got {self.seed}"),
             (self.text_warmup >= 0, f"--text-warmup must be >= 0, got {self.text_warmup}"),
             (self.text_warmup_lr > 0, f"--text-warmup-lr must be > 0, got {self.text_warmup_lr}"),
+            (
+                self.prompts_per_view >= 1,
+                f"--prompts-per-view must be >= 1, got {self.prompts_per_view}",
+            ),
         ]
         for ok, message in checks:
             if not ok:
@@ -84,8 +92,8 @@ class TrainConfig:
         return cls(**{k: v for k, v in data.items() if k in names})
 
     def effective_batch(self, world_size: int = 1) -> int:
-        """Samples per optimiser step over all processes."""
-        return self.batch_size * self.accum * world_size
+        """Samples (prompts) per optimiser step over all processes."""
+        return self.batch_size * self.prompts_per_view * self.accum * world_size
 
     def replace(self, **changes: Any) -> TrainConfig:
         return dataclasses.replace(self, **changes)

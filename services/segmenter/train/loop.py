@@ -57,14 +57,29 @@ class Tokenizer:
 
 
 class LogitsModule(nn.Module):
-    """``forward = model.forward_logits``, so DDP's hooks see the call that makes the loss."""
+    """``forward = model.forward_logits``, so DDP's hooks see the call that makes the loss.
+
+    With K times more prompts than images (dense supervision: image i's prompts are rows
+    i*K .. i*K+K-1), the image tower runs once per image and its tapped tokens are repeated for
+    the K prompts; the decoder then runs B*K times. Equal to K separate forwards (tested).
+    """
 
     def __init__(self, model: nn.Module) -> None:
         super().__init__()
         self.model = model
 
     def forward(self, images: torch.Tensor, tokens: torch.Tensor) -> list[torch.Tensor]:
-        return self.model.forward_logits(images, tokens)
+        b, n = images.shape[0], tokens.shape[0]
+        if n == b:
+            return self.model.forward_logits(images, tokens)
+        if n % b:
+            raise ValueError(f"{n} prompts for {b} images: need a whole number per image")
+        k = n // b
+        m = self.model
+        grid = m.backbone.grid_for(images.shape[2], images.shape[3])
+        feats = [f.repeat_interleave(k, 0) for f in m.backbone.forward_tokens(images, m.taps)]
+        text = m.encode_text(tokens)
+        return m.decode(images.repeat_interleave(k, 0), feats, grid, text)
 
 
 def seed_everything(seed: int) -> None:
@@ -247,6 +262,12 @@ def train(
         from services.segmenter.train.text_warmup import freeze_text_tower
 
         freeze_text_tower(model.backbone.clip)
+    if cfg.freeze_image:
+        from services.segmenter.train.text_warmup import freeze_image_tower
+
+        frozen = freeze_image_tower(model.backbone)
+        if info.is_main:
+            print(f"--freeze-image: {frozen:,} backbone parameters held fixed")
     if train_data is None:
         train_data, val_data = build_datasets(cfg, info)
     elif cfg.val and val_data is None:
@@ -260,6 +281,7 @@ def train(
         tokenizer=Tokenizer(mcfg.context_length),
         augment=Augment() if cfg.augment else None,
         seed=cfg.seed,
+        prompts_per_view=cfg.prompts_per_view,
     )
     criterion = HybridLoss(mode=cfg.loss).to(device)
     optimizer = make_optimizer(model.parameters(), cfg.lr, cfg.weight_decay)
@@ -280,6 +302,7 @@ def train(
             state = torch.load(path, map_location="cpu", weights_only=False)
             saved = TrainConfig.from_dict(state["train_config"])
             fixed = ["model", "backbone", "batch_size", "accum", "lr", "lr_min", "warmup"]
+            fixed.append("prompts_per_view")
             if not cfg.reschedule:
                 fixed.append("steps")
             for key in fixed:
@@ -547,6 +570,8 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         text_warmup=getattr(args, "text_warmup", 0),
         text_warmup_lr=getattr(args, "text_warmup_lr", 1e-3),
         freeze_text=getattr(args, "freeze_text", False),
+        prompts_per_view=getattr(args, "prompts_per_view", 1),
+        freeze_image=getattr(args, "freeze_image", False),
     )
 
 

@@ -133,6 +133,21 @@ def text_tower_parameters(clip: nn.Module) -> Iterator[nn.Parameter]:
             yield p
 
 
+def freeze_image_tower(backbone: nn.Module) -> int:
+    """Stop training everything in the backbone but the text tower (the image tower, its
+    positional embedding, the logit scale); returns how many parameters were frozen.
+
+    For a language-side fine-tune on a CPU: the image tower's backward pass is most of a step,
+    and new wordings need only the text tower, FiLM and decoder to move."""
+    text = {id(p) for p in text_tower_parameters(backbone.clip)}
+    n = 0
+    for p in backbone.parameters():
+        if id(p) not in text:
+            p.requires_grad_(False)
+            n += p.numel()
+    return n
+
+
 def freeze_text_tower(clip: nn.Module) -> int:
     """Stop training the text tower; returns how many parameters were frozen."""
     n = 0
