@@ -177,7 +177,8 @@ class SegmentationDataset(Dataset[Item]):
     def __getitem__(self, index: int) -> Item:
         i = check_index(index, len(self), "SegmentationDataset")
         if self.prompts_per_view > 1:
-            group = list(self.samples.prompt_group(i, self.prompts_per_view))  # type: ignore[union-attr]
+            draw = self.samples.prompt_group  # type: ignore[union-attr]
+            group = list(draw(i, self.prompts_per_view))
         else:
             group = [self.samples[i]]
         image = group[0].image
