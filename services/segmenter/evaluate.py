@@ -305,7 +305,7 @@ def evaluate_segmenter(
         raise ValueError("the test set is empty")
     meters: dict[str, GroupMeter] = {}
     group_meters: dict[str, dict[str, GroupMeter]] = {}
-    tally: dict[str, list[int]] = {}
+    absent_tally: dict[str, list[int]] = {}
     grounding: dict[str, dict[str, dict[str, int]]] = {}
     examples: list[Example] = []
     start = time.perf_counter()
@@ -318,7 +318,7 @@ def evaluate_segmenter(
             if batch:
                 preds = segmenter.predict([s.image for s in batch], [s.prompt for s in batch])
                 for (i, s), p in zip(indexed, preds, strict=True):
-                    t = tally.setdefault(s.kind, [0, 0, 0])
+                    t = absent_tally.setdefault(s.kind, [0, 0, 0])
                     t[0] += 1
                     t[1] += is_empty(p)
                     if s.kind == "negative":
@@ -347,7 +347,7 @@ def evaluate_segmenter(
         g = {k: gm[k].results() for k in SCORED_KINDS if k in gm}
         groups[name] = {"overall": combine(g), **g}
     seconds = time.perf_counter() - start
-    absent = absent_report(tally) if "negative" in tally else {}
+    absent = absent_report(absent_tally) if "negative" in absent_tally else {}
     return Evaluation(results, examples, seconds, groups, grounding, undefined, absent)
 
 
