@@ -1,7 +1,7 @@
-"""The sim room: the planar arm and the procedural tabletop world its eye-in-hand camera sees.
+"""The sim room, the top floor: the simulated planar arm (the plant), the in-process harness
+that drives the services' own cores through Algorithm 1, and the honest verdict of a run.
 
-``services.world`` (numpy + OpenCV only) holds the objects, scenes, the top-down camera
-renderer, masks and prompts; the same renderer makes the segmenter's synthetic training data, so
-the simulated camera sees exactly the world the model was trained on. Nothing heavy is imported
-here.
+It stands on ``services.world`` (the procedural tabletop the eye-in-hand camera sees, the same
+world the segmenter's training data is rendered from) and on the composer's, the servo's and
+the segmenter's cores. Nothing heavy is imported here.
 """

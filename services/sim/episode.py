@@ -43,7 +43,6 @@ class LoopConfig:
     noise_sigma: float = 0.0
     mount: CameraMount = field(default_factory=CameraMount)
     heuristics: Heuristics = field(default_factory=Heuristics)
-    largest_component: bool = False
     track_target: bool = True
     """Follow one mask blob: the largest at first, then the one nearest the last principal
     point (as the composer service does by default; ``--no-track`` there)."""
