@@ -1,13 +1,17 @@
 """Time the salient-object metrics: PySODMetrics 1.6.2 against services.segmenter.metrics.
 
-    python bench/metrics.py [--n 300] [--size 352] [--repeats 3] [--threads 1]
+    python bench/metrics.py [--n 300] [--size 352] [--repeats 3] [--threads 1] [--with-e]
 
 Both run in this process on the same synthetic pairs (deterministic seed): blob-shaped ground
 truth and a blurred, noisy sigmoid prediction, as uint8 maps. Per metric, each side starts from
 the uint8 pair (so each includes its own normalisation, as PySODMetrics' ``step`` does);
-"together" is MAE + S + wF + F on one pair, which for ours is one ``image_metrics`` call that
-shares the normalisation and histograms (and also computes the E-measure). Times are the median
-over repeats of the per-image mean, after a warm-up. It prints what it measured; it asserts
+"together" is MAE + S + wF + F on one pair, which for ours is one ``image_metrics(...,
+with_e=False)`` call that shares the normalisation and histograms: like for like, no E-measure
+on either side. ``--with-e`` adds a row with the E-measure on both sides. The two sides'
+timed passes alternate (reference, ours, reference, ...) so that load from other processes
+falls on both alike; times are this process's CPU time by default (``--clock wall`` for
+elapsed time), the median over repeats of the per-image mean, after a
+warm-up (which also loads ours' compiled kernels). It prints what it measured; it asserts
 nothing.
 """
 
@@ -45,16 +49,34 @@ def synthetic_pairs(n: int, size: int, seed: int = 0) -> list[Pair]:
     return pairs
 
 
-def per_image_ms(fn: Callable[[np.ndarray, np.ndarray], object], pairs: list[Pair], repeats: int):
-    for pred, gt in pairs[:10]:  # warm-up
+CLOCKS: dict[str, Callable[[], float]] = {"cpu": time.process_time, "wall": time.perf_counter}
+
+
+def _pass_ms(
+    fn: Callable[[np.ndarray, np.ndarray], object], pairs: list[Pair], clock: Callable[[], float]
+) -> float:
+    t0 = clock()
+    for pred, gt in pairs:
         fn(pred, gt)
-    runs = []
+    return (clock() - t0) / len(pairs) * 1e3
+
+
+def side_by_side_ms(
+    ref: Callable[[np.ndarray, np.ndarray], object],
+    our: Callable[[np.ndarray, np.ndarray], object],
+    pairs: list[Pair],
+    repeats: int,
+    clock: Callable[[], float],
+) -> tuple[float, float]:
+    """Median per-image ms of each, their timed passes interleaved."""
+    for pred, gt in pairs[:10]:  # warm-up
+        ref(pred, gt)
+        our(pred, gt)
+    ref_runs, our_runs = [], []
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        for pred, gt in pairs:
-            fn(pred, gt)
-        runs.append((time.perf_counter() - t0) / len(pairs) * 1e3)
-    return statistics.median(runs)
+        ref_runs.append(_pass_ms(ref, pairs, clock))
+        our_runs.append(_pass_ms(our, pairs, clock))
+    return statistics.median(ref_runs), statistics.median(our_runs)
 
 
 def reference_steps() -> dict[str, Callable[[np.ndarray, np.ndarray], object]]:
@@ -63,7 +85,13 @@ def reference_steps() -> dict[str, Callable[[np.ndarray, np.ndarray], object]]:
     warnings.filterwarnings("ignore", message="This class will be removed")
     # Fresh evaluators per call would add allocation noise; their lists only grow by a float or
     # a 256-vector per step, so one instance per metric is what a real evaluation does.
-    mae, sm, wfm, fm = ref.MAE(), ref.Smeasure(), ref.WeightedFmeasure(), ref.Fmeasure()
+    mae, sm, wfm, fm, em = (
+        ref.MAE(),
+        ref.Smeasure(),
+        ref.WeightedFmeasure(),
+        ref.Fmeasure(),
+        ref.Emeasure(),
+    )
 
     def together(pred: np.ndarray, gt: np.ndarray) -> None:
         mae.step(pred, gt)
@@ -71,7 +99,18 @@ def reference_steps() -> dict[str, Callable[[np.ndarray, np.ndarray], object]]:
         wfm.step(pred, gt)
         fm.step(pred, gt)
 
-    return {"MAE": mae.step, "S": sm.step, "wF": wfm.step, "F": fm.step, "together": together}
+    def with_e(pred: np.ndarray, gt: np.ndarray) -> None:
+        together(pred, gt)
+        em.step(pred, gt)
+
+    return {
+        "MAE": mae.step,
+        "S": sm.step,
+        "wF": wfm.step,
+        "F": fm.step,
+        "together": together,
+        "with E": with_e,
+    }
 
 
 def our_steps() -> dict[str, Callable[[np.ndarray, np.ndarray], object]]:
@@ -80,8 +119,12 @@ def our_steps() -> dict[str, Callable[[np.ndarray, np.ndarray], object]]:
         "S": ours.s_measure,
         "wF": ours.weighted_f_measure,
         "F": ours.f_measure,
-        "together": ours.image_metrics,
+        "together": lambda pred, gt: ours.image_metrics(pred, gt, with_e=False),
+        "with E": ours.image_metrics,
     }
+
+
+LABELS = {"together": "MAE+S+wF+F together", "with E": "all five (with E)"}
 
 
 def main() -> None:
@@ -92,22 +135,31 @@ def main() -> None:
     parser.add_argument(
         "--threads", type=int, default=1, help="OpenCV threads for ours (default 1: one core)"
     )
+    parser.add_argument(
+        "--clock",
+        choices=sorted(CLOCKS),
+        default="cpu",
+        help="cpu: this process's CPU time (default; steady on a shared machine); wall: elapsed",
+    )
+    parser.add_argument(
+        "--with-e", action="store_true", help="also time all five metrics, E-measure included"
+    )
     args = parser.parse_args()
     cv2.setNumThreads(args.threads)
 
     pairs = synthetic_pairs(args.n, args.size)
     ref_steps, our = reference_steps(), our_steps()
     print(
-        f"{args.n} pairs of {args.size}x{args.size}, median of {args.repeats} passes, "
-        f"OpenCV threads {cv2.getNumThreads()}, numpy {np.__version__}"
+        f"{args.n} pairs of {args.size}x{args.size}, median of {args.repeats} interleaved "
+        f"passes, {args.clock} time, OpenCV threads {cv2.getNumThreads()}, numpy {np.__version__}"
     )
     print(f"{'metric':<22}{'PySODMetrics ms':>16}{'ours ms':>10}{'speed-up':>10}")
-    for name in ("MAE", "S", "wF", "F", "together"):
-        t_ref = per_image_ms(ref_steps[name], pairs, args.repeats)
-        t_our = per_image_ms(our[name], pairs, args.repeats)
-        label = "MAE+S+wF+F together" if name == "together" else name
-        print(f"{label:<22}{t_ref:>16.3f}{t_our:>10.3f}{t_ref / t_our:>9.2f}x")
-    print("(ours 'together' is one image_metrics call and includes the E-measure as well)")
+    names = ["MAE", "S", "wF", "F", "together"] + (["with E"] if args.with_e else [])
+    for name in names:
+        t_ref, t_our = side_by_side_ms(
+            ref_steps[name], our[name], pairs, args.repeats, CLOCKS[args.clock]
+        )
+        print(f"{LABELS.get(name, name):<22}{t_ref:>16.3f}{t_our:>10.3f}{t_ref / t_our:>9.2f}x")
 
 
 if __name__ == "__main__":

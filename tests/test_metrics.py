@@ -23,6 +23,7 @@ from services.segmenter.metrics import (
     e_measure,
     f_measure,
     image_metrics,
+    kernels,
     mae,
     normalize,
     s_measure,
@@ -230,18 +231,75 @@ def test_reference_tie_rule_for_nearest_object_pixel() -> None:
         band = np.flatnonzero(cv2.dilate(gt.view(np.uint8), np.ones((7, 7), np.uint8)) > gt)
         _, (iy, ix) = distance_transform_edt(~gt, return_indices=True)
         want = (iy * gt.shape[1] + ix).ravel()[band]
-        np.testing.assert_array_equal(sod._nearest_object(gt, band), want)
+        got = kernels.nearest_objects(gt, band, sod._OFF_DY, sod._OFF_DX)
+        np.testing.assert_array_equal(got, want)
 
 
-def test_fallbacks_for_large_images_agree(monkeypatch: pytest.MonkeyPatch) -> None:
-    """The SciPy distance and bincount paths (used past OpenCV's exact range) give the same."""
+def test_squared_edt_is_scipys_exactly() -> None:
+    """The compiled EDT gives the integers SciPy's float distances square to, on any mask."""
+    from scipy.ndimage import distance_transform_edt
+
+    rng = np.random.default_rng(5)
+    masks = [rng.random((h, w)) < d for h, w, d in ((1, 1, 1), (1, 40, 0.1), (40, 1, 0.1))]
+    masks += [np.ones((9, 13), bool), np.eye(30, 17, dtype=bool)]
+    for _ in range(150):
+        h, w = rng.integers(1, 60, 2)
+        masks.append(rng.random((h, w)) < rng.choice([0.001, 0.01, 0.1, 0.5, 0.95]))
+    for gt in masks:
+        if not gt.any():
+            gt[rng.integers(gt.shape[0]), rng.integers(gt.shape[1])] = True
+        want = np.rint(distance_transform_edt(~gt) ** 2).astype(np.int64)
+        np.testing.assert_array_equal(kernels.squared_edt(gt), want, err_msg=str(gt.shape))
+    empty = kernels.squared_edt(np.zeros((4, 6), bool))
+    assert (empty > (4 - 1) ** 2 + (6 - 1) ** 2).all()  # nothing to be near
+
+
+def test_far_pixels_beyond_the_importance_table_agree(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Distances past the precomputed table (huge images) are computed one by one, the same."""
     pairs = dataset()[::3]
     fast = ours(pairs).results()
-    monkeypatch.setattr(sod, "_CV2_MAX_SQ_DIST", 0)
-    monkeypatch.setattr(sod, "_CV2_MAX_PIXELS", 0)
+    monkeypatch.setattr(sod, "_IMPORTANCE", sod._IMPORTANCE[:3].copy())
     slow = ours(pairs).results()
     for key in RESULT_KEYS:
         assert_close(slow[key], fast[key], key)
+
+
+def test_mae_fast_path_agrees_with_the_histogram() -> None:
+    """``mae`` alone sums levels in one pass; ``image_metrics`` uses the histogram."""
+    for pred, gt in [*edge_cases().values(), *dataset()[:6]]:
+        for g in (gt, gt > 128):
+            assert abs(mae(pred, g) - image_metrics(pred, g).mae) <= 1e-15
+
+
+def test_adaptive_threshold_exactly_on_a_level_matches_reference() -> None:
+    """2 * mean landing exactly on a present level: the exact mean decides, as the reference."""
+    rng = np.random.default_rng(2)
+    gt = u8(rng.random((20, 20)) < 0.5)
+    cases = []
+    half = np.zeros((20, 20), np.uint8)
+    half[:, :10] = 255  # mean 0.5: threshold exactly 1.0, the top level
+    cases.append(half)
+    quarter = np.zeros((20, 20), np.uint8)
+    quarter[:, :5] = 255
+    quarter[:, 5:10] = 127  # levels 0, 127/255 and 1 after the stretch
+    cases.append(quarter)
+    thirds = np.full((3, 3), 0, np.uint8)
+    thirds[0] = 255
+    cases.append(thirds)
+    for pred in cases:
+        g = gt[: pred.shape[0], : pred.shape[1]]
+        want = reference([(pred, g)])
+        assert_close(f_measure(pred, g).adaptive, want["adpf"], "adpf")
+        assert_close(e_measure(pred, g).adaptive, want["adpe"], "adpe")
+
+
+def test_image_metrics_without_e_measure() -> None:
+    pred, gt = edge_cases()["blob"]
+    full, lean = image_metrics(pred, gt), image_metrics(pred, gt, with_e=False)
+    assert lean.em is None and full.em is not None
+    assert (lean.mae, lean.sm, lean.wfm) == (full.mae, full.sm, full.wfm)
+    with pytest.raises(ValueError, match="E-measure"):
+        SODMetrics().add(lean)
 
 
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])

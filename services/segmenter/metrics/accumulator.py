@@ -59,7 +59,9 @@ class SODMetrics:
         return metrics
 
     def add(self, m: ImageMetrics) -> None:
-        """Add an already computed image (e.g. from a worker process)."""
+        """Add an already computed image (e.g. from a worker process); it needs its E-measure."""
+        if m.em is None:
+            raise ValueError("image metrics without the E-measure cannot be aggregated")
         self._mae.append(m.mae)
         self._sm.append(m.sm)
         self._wfm.append(m.wfm)

@@ -10,11 +10,12 @@ fraction of the cost:
   table, and most statistics follow from one histogram of (level, gt) pairs: MAE, the
   object part of S, both threshold curves and the adaptive scores.
 - The region part of S needs four such histograms, one per quadrant around the gt centroid.
-- The weighted F-measure needs, for each background pixel, the error of its nearest object
-  pixel, but only where a 7x7 blur centred on an object pixel can see it: a band of Chebyshev
-  radius 3. That band is searched directly with SciPy's tie rule (the nearest object pixel
-  with the smallest column, then the smallest row), and the distances come from OpenCV's
-  exact Euclidean transform, so no full feature transform is needed.
+- The weighted F-measure needs, for each background pixel, its exact Euclidean distance to
+  the object and, where a 7x7 blur centred on an object pixel can see it (a band of Chebyshev
+  radius 3), the error of its nearest object pixel under SciPy's tie rule (the smallest
+  column, then the smallest row). Both come from one compiled pass
+  (:mod:`~services.segmenter.metrics.kernels`: an integer EDT, the band searched directly,
+  the blur evaluated on the object only), so no full feature transform is ever built.
 
 Every function takes the prediction as uint8 (or a float probability map, converted with
 :func:`to_uint8`) and the ground truth as uint8 (``> 128`` is object) or bool.
@@ -28,7 +29,8 @@ from typing import Final, NamedTuple
 
 import cv2
 import numpy as np
-from scipy.ndimage import distance_transform_edt
+
+from services.segmenter.metrics import kernels
 
 EPS: Final[float] = float(np.spacing(1))
 """MATLAB's ``eps``, as used throughout PySODMetrics."""
@@ -39,12 +41,10 @@ N_THRESHOLDS: Final[int] = 256
 _LEVELS: Final = np.arange(256, dtype=np.float64) / 255
 _LN_HALF_FIFTH: Final[float] = float(np.log(0.5) / 5)  # wF pixel importance, MATLAB's log(1-0.5)/5
 _BAND: Final[int] = 3  # half size of the 7x7 wF blur
-_BAND_KERNEL: Final = np.ones((2 * _BAND + 1, 2 * _BAND + 1), np.uint8)
-# cv2's float32 distances square back to exact integers while d^2 stays well inside float32's
-# 24-bit mantissa; larger images fall back to SciPy's (slower, float64) transform.
-_CV2_MAX_SQ_DIST: Final[int] = 1 << 22
-# calcHist counts in float32, exact below 2**24 per bin.
-_CV2_MAX_PIXELS: Final[int] = 1 << 24
+# 1 - exp(ln(0.5)/5 * sqrt(n)) for squared distances n below this, as one numpy expression
+# (8 MiB); farther pixels, only in images over ~1400 px on a side, are computed one by one.
+_IMPORTANCE_SIZE: Final[int] = 1 << 20
+_MEAN_SLACK: Final[float] = 1e-10  # far above the rounding of two orders of summation
 
 
 def _gauss_1d(size: int = 7, sigma: float = 5.0) -> np.ndarray:
@@ -58,15 +58,13 @@ def _gauss_1d(size: int = 7, sigma: float = 5.0) -> np.ndarray:
 _GAUSS: Final = _gauss_1d()
 
 
-def _search_offsets() -> tuple[np.ndarray, np.ndarray, tuple[tuple[int, int], ...]]:
+def _search_offsets() -> tuple[np.ndarray, np.ndarray]:
     """Offsets (dy, dx) that can hold the nearest object pixel of a band pixel, in SciPy's order.
 
     A band pixel lies within Chebyshev distance 3 of an object pixel, so its nearest object
     pixel is at squared distance <= 18. ``scipy.ndimage.distance_transform_edt`` resolves ties
     towards the smaller column, then the smaller row, so the offsets are sorted by
-    (squared distance, dx, dy) and the first hit is the answer. They are searched in three
-    groups (Chebyshev rings 1, 2 and 3), each as one vectorised gather over the pixels still
-    unresolved.
+    (squared distance, dx, dy) and the first hit is the answer.
     """
     limit = 2 * _BAND * _BAND
     offs = [
@@ -76,14 +74,13 @@ def _search_offsets() -> tuple[np.ndarray, np.ndarray, tuple[tuple[int, int], ..
         if 0 < dy * dy + dx * dx <= limit
     ]
     offs.sort()
-    d2 = [o[0] for o in offs]
-    cuts = [0] + [sum(1 for v in d2 if v <= 2 * r * r) for r in range(1, _BAND + 1)]
-    groups = tuple(zip(cuts[:-1], cuts[1:], strict=True))
-    return np.array([o[2] for o in offs]), np.array([o[1] for o in offs]), groups
+    return np.array([o[2] for o in offs]), np.array([o[1] for o in offs])
 
 
-_OFF_DY, _OFF_DX, _OFF_GROUPS = _search_offsets()
-_PAD: Final[int] = int(np.abs(_OFF_DY).max())
+_OFF_DY, _OFF_DX = _search_offsets()
+_IMPORTANCE: Final = 1.0 - np.exp(
+    _LN_HALF_FIFTH * np.sqrt(np.arange(_IMPORTANCE_SIZE, dtype=float))
+)
 
 
 class FMeasure(NamedTuple):
@@ -104,13 +101,13 @@ class EMeasure(NamedTuple):
 
 @dataclass(frozen=True)
 class ImageMetrics:
-    """Every metric of one (prediction, ground truth) pair."""
+    """Every metric of one (prediction, ground truth) pair (``em`` is None when not asked for)."""
 
     mae: float
     sm: float
     wfm: float
     fm: FMeasure
-    em: EMeasure
+    em: EMeasure | None
 
 
 def to_uint8(prob: np.ndarray) -> np.ndarray:
@@ -201,10 +198,6 @@ class _Pair:
         return cv2.LUT(self.u8, self.table)
 
     @cached_property
-    def gt8(self) -> np.ndarray:
-        return self.gt.view(np.uint8)
-
-    @cached_property
     def mean(self) -> float:
         """``np.mean`` of the normalised prediction, summed in the reference's order.
 
@@ -213,24 +206,14 @@ class _Pair:
         """
         return float(np.mean(self.pred))
 
-    def _joint_hist(self, region: tuple[slice, slice]) -> np.ndarray:
-        """Pixel counts per (gt, level) in a region, shape (2, 256)."""
-        u8, gt8 = self.u8[region], self.gt8[region]
-        if u8.size == 0:
-            return np.zeros((2, 256), np.int64)
-        if u8.size < _CV2_MAX_PIXELS:
-            h = cv2.calcHist([u8, gt8], [0, 1], None, [256, 2], [0, 256, 0, 2])
-            return h.T.astype(np.int64)
-        codes = (gt8.astype(np.intp) << 8) | u8
-        return np.bincount(codes.ravel(), minlength=512).reshape(2, 256)
-
     @cached_property
     def hist(self) -> np.ndarray:
         """Pixel counts per (gt, level), shape (2, 256): row 0 background, row 1 object."""
         quads = self.__dict__.get("quadrants")
         if quads is not None:
             return quads[1].sum(axis=0)
-        return self._joint_hist((slice(None), slice(None)))
+        h, w = self.shape
+        return kernels.joint_histograms(self.u8, self.gt, h, w)[0]
 
     @cached_property
     def n_fg(self) -> int:
@@ -240,18 +223,14 @@ class _Pair:
     def quadrants(self) -> tuple[tuple[int, int], np.ndarray]:
         """The S-measure split point (MATLAB indexing) and per-quadrant histograms (4, 2, 256)."""
         h, w = self.shape
-        rows = cv2.reduce(self.gt8, 1, cv2.REDUCE_SUM, dtype=cv2.CV_32S).ravel()
-        cols = cv2.reduce(self.gt8, 0, cv2.REDUCE_SUM, dtype=cv2.CV_32S).ravel()
-        n = int(rows.sum(dtype=np.int64))
+        n, sum_y, sum_x = kernels.gt_moments(self.gt)
         if n == 0:
             cy, cx = int(np.round(h / 2)), int(np.round(w / 2))
         else:
             # Integer sums then one division: the same double as argwhere(gt).mean(axis=0).
-            cy = int(np.round(int(np.dot(rows.astype(np.int64), np.arange(h))) / n))
-            cx = int(np.round(int(np.dot(cols.astype(np.int64), np.arange(w))) / n))
+            cy, cx = int(np.round(sum_y / n)), int(np.round(sum_x / n))
         cy, cx = cy + 1, cx + 1
-        hists = np.stack([self._joint_hist(r) for r in _quadrant_regions(h, w, cy, cx)])
-        return (cy, cx), hists
+        return (cy, cx), kernels.joint_histograms(self.u8, self.gt, cy, cx)
 
 
 def _quadrant_regions(h: int, w: int, cy: int, cx: int) -> tuple[tuple[slice, slice], ...]:
@@ -268,14 +247,42 @@ def _quadrant_regions(h: int, w: int, cy: int, cx: int) -> tuple[tuple[slice, sl
 # MAE
 
 
+_LEVEL_INTS: Final = np.arange(256, dtype=np.int64)
+
+
+def _mae_from_sums(lo: int, hi: int, n_fg: int, sum_bg: int, sum_fg: int, size: int) -> float:
+    """MAE from integer level sums: ``(sum_bg (l - lo) + sum_fg (hi - l)) / (hi - lo) / n``.
+
+    The reference stretches each level to ``(l - lo) / (hi - lo)`` (no stretch for a constant
+    map) and averages ``|pred - gt|``; summing exact integers first and dividing last gives that
+    mean to the last few units in the last place.
+    """
+    n_bg = size - n_fg
+    if lo == hi:
+        return float((sum_bg + (255 * n_fg - sum_fg)) / 255 / size)
+    return float(((sum_bg - lo * n_bg) + (hi * n_fg - sum_fg)) / (hi - lo) / size)
+
+
 def _mae(p: _Pair) -> float:
     bg, fg = p.hist
-    return float((bg @ p.table + fg @ (1.0 - p.table)) / p.size)
+    present = np.flatnonzero(bg + fg)
+    lo, hi = int(present[0]), int(present[-1])
+    n_fg = int(fg.sum())
+    return _mae_from_sums(lo, hi, n_fg, int(bg @ _LEVEL_INTS), int(fg @ _LEVEL_INTS), p.size)
 
 
 def mae(pred: np.ndarray, gt: np.ndarray) -> float:
-    """Mean absolute error between the normalised prediction and the binary ground truth."""
-    return _mae(_Pair.build(pred, gt))
+    """Mean absolute error between the normalised prediction and the binary ground truth.
+
+    On its own it needs no histogram: with levels ``l`` stretched from ``[lo, hi]`` it is
+    ``(sum_bg (l - lo) + sum_fg (hi - l)) / (hi - lo) / n``, from integer sums of one pass.
+    """
+    u8, gt = np.asarray(pred), np.asarray(gt)
+    plain = u8.dtype == np.uint8 and gt.dtype in (np.uint8, np.bool_)
+    if not plain or u8.shape != gt.shape or u8.ndim != 2 or u8.size == 0:
+        return _mae(_Pair.build(pred, gt))  # conversions, and the errors that explain a misuse
+    above = 128 if gt.dtype == np.uint8 else 0
+    return _mae_from_sums(*kernels.abs_error_sums(u8, gt.view(np.uint8), above), u8.size)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -374,68 +381,13 @@ def s_measure(pred: np.ndarray, gt: np.ndarray, alpha: float = 0.5) -> float:
 # Weighted F-measure
 
 
-def _nearest_object(gt: np.ndarray, band: np.ndarray) -> np.ndarray:
-    """Flat index of the nearest object pixel for each flat index in ``band``, SciPy's choice."""
-    h, w = gt.shape
-    wp = w + 2 * _PAD
-    padded = np.zeros((h + 2 * _PAD, wp), dtype=bool)
-    padded[_PAD : _PAD + h, _PAD : _PAD + w] = gt
-    flat = padded.ravel()
-    rows, cols = np.divmod(band, w)
-    todo = (rows + _PAD) * wp + (cols + _PAD)
-    where = np.arange(band.size)
-    nearest = np.empty_like(band)
-    step_padded = _OFF_DY * wp + _OFF_DX
-    step = _OFF_DY * w + _OFF_DX
-    for lo, hi in _OFF_GROUPS:
-        hits = flat[todo[:, None] + step_padded[None, lo:hi]]
-        first = hits.argmax(axis=1)
-        found = hits[np.arange(first.size), first]
-        idx = where[found]
-        nearest[idx] = band[idx] + step[lo:hi][first[found]]
-        missing = ~found
-        todo, where = todo[missing], where[missing]
-        if where.size == 0:
-            break
-    return nearest
-
-
-def _background_distance(gt: np.ndarray) -> np.ndarray:
-    """Euclidean distance of every pixel to the nearest object pixel, as SciPy's doubles."""
-    h, w = gt.shape
-    if (h - 1) ** 2 + (w - 1) ** 2 >= _CV2_MAX_SQ_DIST:
-        return distance_transform_edt(~gt)
-    d32 = cv2.distanceTransform((~gt).view(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
-    # Exact squared distances are integers: recover them, then take SciPy's float64 sqrt.
-    d = d32.astype(np.float64)
-    np.multiply(d, d, out=d)
-    np.rint(d, out=d)
-    return np.sqrt(d, out=d)
-
-
 def _weighted_f_measure(p: _Pair, beta2: float = 1.0) -> float:
     k = p.n_fg
     if k == 0:
         return 0.0
-    gt, gt8 = p.gt, p.gt8
-    err = p.pred.copy()  # |pred - gt|: pred on the background, 1 - pred on the object
-    np.subtract(1.0, p.pred, out=err, where=gt)
-    # Pixel dependency: background pixels the blur can see take their nearest object's error.
-    band = np.flatnonzero(cv2.dilate(gt8, _BAND_KERNEL) > gt8)
-    err_t = err.copy()
-    if band.size:
-        err_t.ravel()[band] = err.ravel()[_nearest_object(gt, band)]
-    blurred = cv2.sepFilter2D(err_t, cv2.CV_64F, _GAUSS, _GAUSS, borderType=cv2.BORDER_CONSTANT)
-    np.minimum(blurred, err, out=blurred)
-    fg_err = float(np.sum(blurred, where=gt))
-    # Pixel importance on the background: B = 2 - exp(ln(0.5)/5 * dist) = 1 + (1 - exp(...)).
-    extra = _background_distance(gt)
-    extra *= _LN_HALF_FIFTH
-    np.exp(extra, out=extra)
-    np.subtract(1.0, extra, out=extra)  # exactly 0 on the object (distance 0)
-    # (einsum, not a BLAS dot: threaded OpenBLAS is slow on small, busy machines)
-    bg_err = float(p.hist[0] @ p.table) + float(np.einsum("ij,ij->", err, extra))
-
+    fg_err, bg_err = kernels.weighted_f_errors(
+        p.u8, p.gt, p.table, _IMPORTANCE, _LN_HALF_FIFTH, _OFF_DY, _OFF_DX, _GAUSS
+    )
     tp = k - fg_err
     recall = 1 - fg_err / k
     precision = tp / (tp + bg_err + EPS)
@@ -464,10 +416,24 @@ def _threshold_counts(p: _Pair) -> tuple[np.ndarray, np.ndarray]:
     return np.cumsum(fg_hist[::-1]), np.cumsum(bg_hist[::-1])
 
 
+def _adaptive_threshold(p: _Pair) -> float:
+    """``min(2 * mean(pred), 1)`` as the reference decides it, mostly without its mean.
+
+    The mean from the histogram differs from the reference's ``np.mean`` by rounding only
+    (orders of magnitude below 1e-10), and the threshold only matters through which levels
+    reach it; so the exact mean over the image is taken only when a present level lies that
+    close to the threshold.
+    """
+    counts = p.hist.sum(axis=0)
+    twice = 2 * float(counts @ p.table) / p.size
+    if np.any(np.abs(p.table[counts > 0] - twice) <= _MEAN_SLACK):
+        twice = 2 * p.mean
+    return min(twice, 1.0)
+
+
 def _adaptive_counts(p: _Pair) -> tuple[int, int]:
     """Object and background pixels with ``pred >= min(2 * mean(pred), 1)``."""
-    threshold = min(2 * p.mean, 1.0)
-    selected = p.table >= threshold
+    selected = p.table >= _adaptive_threshold(p)
     bg, fg = p.hist
     return int(fg[selected].sum()), int(bg[selected].sum())
 
@@ -540,13 +506,21 @@ def e_measure(pred: np.ndarray, gt: np.ndarray) -> EMeasure:
 # ---------------------------------------------------------------------------------------------
 
 
-def _image_metrics(p: _Pair) -> ImageMetrics:
+def _image_metrics(p: _Pair, with_e: bool = True) -> ImageMetrics:
     sm = _s_measure(p)  # first: its quadrant histograms also give the joint histogram
     return ImageMetrics(
-        mae=_mae(p), sm=sm, wfm=_weighted_f_measure(p), fm=_f_measure(p), em=_e_measure(p)
+        mae=_mae(p),
+        sm=sm,
+        wfm=_weighted_f_measure(p),
+        fm=_f_measure(p),
+        em=_e_measure(p) if with_e else None,
     )
 
 
-def image_metrics(pred: np.ndarray, gt: np.ndarray) -> ImageMetrics:
-    """All metrics of one pair, sharing the normalisation and histograms between them."""
-    return _image_metrics(_Pair.build(pred, gt))
+def image_metrics(pred: np.ndarray, gt: np.ndarray, *, with_e: bool = True) -> ImageMetrics:
+    """All metrics of one pair, sharing the normalisation and histograms between them.
+
+    ``with_e=False`` leaves out the E-measure (``em`` is then None), e.g. to compare like for
+    like with a tool that computes only MAE, S, wF and F.
+    """
+    return _image_metrics(_Pair.build(pred, gt), with_e)
