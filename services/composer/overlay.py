@@ -11,7 +11,7 @@ import numpy as np
 
 from services.composer.constraints import Composition, normalize_line
 
-__all__ = ["draw_overlay"]
+__all__ = ["draw_overlay", "wrap_text"]
 
 Color = tuple[int, int, int]
 
@@ -44,6 +44,38 @@ def _pt(p: np.ndarray) -> tuple[int, int]:
     return int(round(float(p[0]))), int(round(float(p[1])))
 
 
+def wrap_text(text: str, width: int, scale: float, thickness: int) -> list[str]:
+    """``text`` broken into lines no wider than ``width`` px in Hershey Simplex at ``scale``.
+
+    Breaks at spaces; a word wider than the line on its own is cut between characters, so
+    nothing is ever clipped at the image border.
+    """
+    font = cv2.FONT_HERSHEY_SIMPLEX
+
+    def fits(s: str) -> bool:
+        return cv2.getTextSize(s, font, scale, thickness)[0][0] <= width
+
+    lines: list[str] = []
+    current = ""
+    for word in text.split():
+        candidate = f"{current} {word}" if current else word
+        if fits(candidate):
+            current = candidate
+            continue
+        if current:
+            lines.append(current)
+        while not fits(word) and len(word) > 1:
+            cut = len(word) - 1
+            while cut > 1 and not fits(word[:cut]):
+                cut -= 1
+            lines.append(word[:cut])
+            word = word[cut:]
+        current = word
+    if current:
+        lines.append(current)
+    return lines
+
+
 def _text(img: np.ndarray, text: str, org: tuple[int, int], scale: float, color: Color) -> None:
     thick = max(1, int(round(scale * 2)))
     cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), thick + 2, cv2.LINE_AA)
@@ -65,11 +97,14 @@ def draw_overlay(
     alpha: float = 0.35,
     show_text: bool = True,
     title: str | None = None,
+    prompt: str | None = None,
 ) -> np.ndarray:
     """Return a copy of ``rgb`` (H, W, 3 uint8) annotated with ``composition``.
 
     ``prob_map`` (H, W) is tinted where ``> threshold`` and outlined; pass None to skip it.
     When the target was not found the end-effector geometry is still drawn, with the reason.
+    ``title`` and ``prompt`` (shown as ``prompt: ...``) head the text; every line is wrapped to
+    the image width rather than clipped.
     """
     img = np.asarray(rgb)
     if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
@@ -120,13 +155,17 @@ def draw_overlay(
         lines: list[tuple[str, Color]] = []
         if title:
             lines.append((title, TEXT))
+        if prompt:
+            lines.append((f"prompt: {prompt}", TEXT))
         if composition.found:
             lines += [(_fmt(k, v), TEXT) for k, v in composition.values.items()]
             if composition.error_px is not None:
                 lines.append((f"|e|: {composition.error_px:.1f} px", TEXT))
         else:
             lines.append((f"not found: {composition.reason}", ALERT))
+        thick_text = max(1, int(round(scale * 2))) + 2
         for text, color in lines:
-            _text(out, text, (6, y), scale, color)
-            y += step
+            for part in wrap_text(text, max(1, w - 12), scale, thick_text):
+                _text(out, part, (6, y), scale, color)
+                y += step
     return out

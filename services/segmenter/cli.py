@@ -57,10 +57,14 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser(
         "segment",
-        help="segment what a prompt refers to in one image",
+        help="segment what prompts refer to in images (one model load for all)",
         description=(
-            "Run a CLIPUNetr-family checkpoint (safetensors + JSON config in one folder) on one "
-            "image and write the probability map as an 8-bit PNG, optionally with an overlay."
+            "Run a CLIPUNetr-family checkpoint (safetensors + JSON config in one folder) on "
+            "images and write each probability map as an 8-bit PNG, optionally with an overlay "
+            "that shows the prompt. Repeat --image and --prompt: one prompt applies to every "
+            "image, one image takes every prompt, equal counts pair up in order; the model "
+            "loads once and the pairs run in batches. With several pairs --out and --overlay "
+            "are folders (files named <image stem>-<prompt>.png)."
         ),
     )
     p.add_argument(
@@ -68,11 +72,19 @@ def register(sub: argparse._SubParsersAction) -> None:
         default=None,
         help="checkpoint folder (default: the shipped models/tabletop-tiny)",
     )
-    p.add_argument("--image", required=True, help="input image (any size, RGB or gray)")
-    p.add_argument("--prompt", required=True, help='referring expression, e.g. "the yellow banana"')
-    p.add_argument("--out", required=True, help="output mask PNG (probability x 255)")
-    p.add_argument("--overlay", default=None, help="also write the image with the mask overlaid")
+    p.add_argument(
+        "--image", required=True, action="append", help="input image (repeatable; RGB or gray)"
+    )
+    p.add_argument(
+        "--prompt",
+        required=True,
+        action="append",
+        help='referring expression, e.g. "the yellow banana" (repeatable; not empty)',
+    )
+    p.add_argument("--out", required=True, help="output mask PNG, or a folder for several pairs")
+    p.add_argument("--overlay", default=None, help="also write overlays (a PNG, or a folder)")
     p.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:1 ...")
+    p.add_argument("--batch-size", type=int, default=8, help="images per forward pass (8)")
     p.set_defaults(func=_segment)
 
     _register_train(sub)

@@ -4,10 +4,15 @@ Images are resized (bilinear, antialiased) to the checkpoint's native input size
 with its mean/std, run in batches under ``torch.inference_mode``, and the fused map is resized
 back bilinearly. Text embeddings are cached per prompt (a servo loop asks the same prompt every
 frame), so the text tower runs once per distinct prompt.
+
+Backends for the image path: ``torch`` (eager) or ``onnx`` (ONNX Runtime on the CPU, the same
+maps to ~1e-4 and several times faster on 2 cores, see ``ort_backend``); ``auto``, the
+default of :meth:`Segmenter.load`, takes ``onnx`` on the CPU when onnxruntime is installed.
 """
 
 from __future__ import annotations
 
+import logging
 import os
 from collections import OrderedDict
 from collections.abc import Sequence
@@ -24,6 +29,8 @@ from services.segmenter.model.config import ModelConfig
 #: The shipped model (trained separately); ``PROMPTSERVO_MODEL`` overrides it.
 DEFAULT_MODEL_DIR = Path(__file__).resolve().parents[2] / "models" / "tabletop-tiny"
 MODEL_ENV = "PROMPTSERVO_MODEL"
+
+log = logging.getLogger(__name__)
 
 
 def default_model_dir() -> Path:
@@ -42,6 +49,7 @@ class Segmenter:
         device: str | torch.device | None = None,
         batch_size: int = 8,
         cache_size: int = 256,
+        backend: str = "torch",
     ) -> None:
         config = config or model.config
         if config is None:
@@ -57,14 +65,44 @@ class Segmenter:
         self._mean = torch.tensor(config.mean, device=self.device).view(1, 3, 1, 1)
         self._std = torch.tensor(config.std, device=self.device).view(1, 3, 1, 1)
         self._text: OrderedDict[str, torch.Tensor] = OrderedDict()
+        self.backend = self._pick_backend(backend)
+        self._ort = None
+        if self.backend == "onnx":
+            from services.segmenter.ort_backend import OrtForward
+
+            try:
+                self._ort = OrtForward(self.model, self.size, torch.get_num_threads())
+            except Exception as exc:  # an export or runtime failure must not stop a service
+                if backend == "onnx":
+                    raise
+                log.warning("ONNX Runtime unavailable for this model (%s); using torch", exc)
+                self.backend = "torch"
+
+    def _pick_backend(self, backend: str) -> str:
+        if backend not in ("auto", "torch", "onnx"):
+            raise ValueError(f"backend must be 'auto', 'torch' or 'onnx', got {backend!r}")
+        if backend == "torch":
+            return backend
+        from services.segmenter import ort_backend
+
+        usable = self.device.type == "cpu" and ort_backend.available()
+        if backend == "onnx" and not usable:
+            why = "runs on the CPU only" if self.device.type != "cpu" else "is not installed"
+            raise ValueError(f"backend 'onnx': onnxruntime {why}")
+        return "onnx" if usable else "torch"
 
     @classmethod
     def load(
-        cls, checkpoint_dir: str | Path | None = None, device: str | torch.device = "cpu", **kw
+        cls,
+        checkpoint_dir: str | Path | None = None,
+        device: str | torch.device = "cpu",
+        backend: str = "auto",
+        **kw,
     ) -> Segmenter:
-        """From a checkpoint folder (default: :func:`default_model_dir`)."""
+        """From a checkpoint folder (default: :func:`default_model_dir`); ONNX Runtime on the
+        CPU where it is installed (``backend="torch"`` for eager PyTorch)."""
         model = load_checkpoint(checkpoint_dir or default_model_dir(), device=device)
-        return cls(model, model.config, device=device, **kw)
+        return cls(model, model.config, device=device, backend=backend, **kw)
 
     @classmethod
     def from_model(
@@ -105,6 +143,12 @@ class Segmenter:
             )
         return (torch.cat(batch) - self._mean) / self._std
 
+    def fused_logits(self, x: torch.Tensor, text: torch.Tensor) -> torch.Tensor:
+        """(B, 1, h, w) fused logits of preprocessed images, from the chosen backend."""
+        if self._ort is not None:
+            return self._ort(x, text)
+        return self.model.forward_logits(x, text_embedding=text)[-1]
+
     # --- the call --------------------------------------------------------------------------
     @torch.inference_mode()
     def predict(
@@ -128,7 +172,7 @@ class Segmenter:
             chunk = images[start : start + self.batch_size]
             x = self.preprocess(chunk)
             text = self.text_embeddings(prompts[start : start + self.batch_size])
-            probs = self.model.forward_logits(x, text_embedding=text)[-1].float().sigmoid()
+            probs = self.fused_logits(x, text).float().sigmoid()
             for img, p in zip(chunk, probs, strict=True):
                 full = F.interpolate(
                     p[None], size=img.shape[:2], mode="bilinear", align_corners=False

@@ -1,0 +1,141 @@
+"""ONNX Runtime for the image path of a segmentation model on the CPU.
+
+Why: the shipped model is small enough that eager PyTorch spends most of a frame between
+operators (layout copies, separate norm and activation kernels). Exported once to ONNX,
+ONNX Runtime fuses them; on 2 cores it runs the same fused map several times faster
+(docs/benchmarks.md), within ~1e-4 of eager PyTorch.
+
+Only ``images, text embedding -> fused logits`` is exported, with a free batch axis and the
+checkpoint's native size fixed; the text tower stays in PyTorch behind the prompt cache. The
+export takes seconds, so the graph is cached on disk (``$PROMPTSERVO_CACHE``, else
+``$XDG_CACHE_HOME/promptservo`` or ``~/.cache/promptservo``), keyed by a hash of the weights,
+the size and the torch/onnxruntime versions; the file is written atomically.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import logging
+import os
+import tempfile
+import warnings
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from services.segmenter.model.base import SegmentationModel
+
+log = logging.getLogger(__name__)
+
+CACHE_ENV = "PROMPTSERVO_CACHE"
+_EXPORT_FORMAT = 1  # bump when the exported graph changes
+
+
+def available() -> bool:
+    """Whether onnxruntime can be imported (it is in the ``segmenter`` extra)."""
+    try:
+        import onnxruntime  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def cache_dir() -> Path:
+    if env := os.environ.get(CACHE_ENV):
+        return Path(env).expanduser()
+    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+    return Path(base) / "promptservo"
+
+
+class _FusedLogits(nn.Module):
+    """``forward_logits(...)[-1]`` at one input size, the positional embedding a constant."""
+
+    def __init__(self, model: SegmentationModel, size: tuple[int, int]) -> None:
+        super().__init__()
+        self.model = model
+        backbone = model.backbone
+        self._pos = backbone.positional_embedding(backbone.grid_for(*size)).detach().clone()
+
+    def forward(self, images: torch.Tensor, text: torch.Tensor) -> torch.Tensor:
+        backbone = self.model.backbone
+        # The antialiased bicubic resize of the positional embedding has no ONNX operator; at
+        # a fixed size it is a constant, so the traced graph reads the precomputed one.
+        backbone.positional_embedding = lambda grid: self._pos
+        try:
+            return self.model.forward_logits(images, text_embedding=text)[-1]
+        finally:
+            del backbone.positional_embedding
+
+
+def _key(model: SegmentationModel, size: tuple[int, int]) -> str:
+    import onnxruntime
+
+    h = hashlib.sha256()
+    h.update(repr((_EXPORT_FORMAT, size, torch.__version__, onnxruntime.__version__)).encode())
+    for name, tensor in model.state_dict().items():
+        h.update(name.encode())
+        h.update(tensor.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()[:32]
+
+
+def export_onnx(model: SegmentationModel, size: tuple[int, int], embed_dim: int) -> bytes:
+    """The fused-logits graph as ONNX bytes (batch axis free)."""
+    wrapper = _FusedLogits(model, size).eval()
+    images = torch.zeros(2, 3, *size)
+    text = torch.zeros(2, embed_dim)
+    buf = io.BytesIO()
+    with torch.inference_mode(False), torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the exporter's deprecation and tracer notices
+        torch.onnx.export(
+            wrapper,
+            (images, text),
+            buf,
+            input_names=["images", "text"],
+            output_names=["logits"],
+            dynamic_axes={"images": {0: "batch"}, "text": {0: "batch"}, "logits": {0: "batch"}},
+            opset_version=18,
+            dynamo=False,
+        )
+    return buf.getvalue()
+
+
+def _cached_onnx(model: SegmentationModel, size: tuple[int, int], embed_dim: int) -> bytes:
+    path = cache_dir() / "onnx" / f"{_key(model, size)}.onnx"
+    if path.is_file():
+        return path.read_bytes()
+    data = export_onnx(model, size, embed_dim)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=path.parent, suffix=".tmp", delete=False) as f:
+            f.write(data)
+        os.replace(f.name, path)
+    except OSError as exc:  # a read-only home: run from memory, export again next time
+        log.warning("could not cache the ONNX graph in %s: %s", path.parent, exc)
+    return data
+
+
+class OrtForward:
+    """Fused logits from ONNX Runtime: ``(B, 3, H, W)`` normalised images -> ``(B, 1, H, W)``."""
+
+    def __init__(self, model: SegmentationModel, size: tuple[int, int], threads: int) -> None:
+        import onnxruntime as ort
+
+        embed_dim = int(model.backbone.embed_dim)
+        data = _cached_onnx(model, tuple(size), embed_dim)
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = max(1, threads)
+        opts.inter_op_num_threads = 1
+        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        opts.log_severity_level = 3  # warnings about unused initialisers are noise here
+        self.session = ort.InferenceSession(data, opts, providers=["CPUExecutionProvider"])
+        self.size = tuple(size)
+
+    def __call__(self, images: torch.Tensor, text: torch.Tensor) -> torch.Tensor:
+        feeds = {
+            "images": np.ascontiguousarray(images.float().cpu().numpy()),
+            "text": np.ascontiguousarray(text.float().cpu().numpy()),
+        }
+        return torch.from_numpy(self.session.run(None, feeds)[0])
