@@ -538,3 +538,29 @@ def test_dashboard_in_headless_chromium(served: Served, browser: Any, tmp_path: 
         [img[:y0].reshape(-1, 3), img[y0 + int(height * dpr) :].reshape(-1, 3)]
     )
     assert near_fraction(outside[None], TABLE, 25) < 0.05  # the table is only in the live view
+
+
+def test_dashboard_takes_the_key_from_its_address_and_says_idle(
+    served: Served, browser: Any
+) -> None:
+    """``/?token=KEY`` logs the page in (and leaves the address); an idle robot reads as idle."""
+    from selenium.webdriver.support.ui import WebDriverWait
+
+    def wait(pred: Callable[[Any], Any], what: str, timeout: float = 20) -> Any:
+        return WebDriverWait(browser, timeout, poll_frequency=0.1).until(pred, message=what)
+
+    def attr(element_id: str, name: str) -> str:
+        el = browser.execute_script(f"return document.getElementById('{element_id}')")
+        return str(el.get_attribute(name) or "")
+
+    with FakePipeline(served.bus):
+        browser.get(f"{served.base}/?token={KEY}&fps=5")
+        wait(lambda d: attr("robot", "value") == ROBOT, "the key from the address was not used")
+        assert browser.execute_script("return localStorage.getItem('promptservo.apiKey')") == KEY
+        assert "token" not in browser.current_url and "fps=5" in browser.current_url
+        wait(lambda d: attr("live", "data-frame-id"), "no live frame arrived")
+        wait(lambda d: attr("frame-info", "data-liveness") == "live", "a fresh frame is not live")
+    # no task ran and the camera stopped: the last picture is an idle robot's, not a freeze
+    wait(lambda d: attr("frame-info", "data-liveness") == "idle", "an idle robot not shown idle")
+    text = browser.execute_script("return document.getElementById('frame-info').textContent")
+    assert "robot idle" in text

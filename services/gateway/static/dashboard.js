@@ -1,6 +1,7 @@
 // promptservo dashboard: plain JS, no libraries, nothing loaded from outside the gateway.
 // REST calls send "Authorization: Bearer <key>"; the EventSource stream, which cannot set
-// headers, passes the same key as ?token=. The key lives in this browser's localStorage.
+// headers, passes the same key as ?token=. The key lives in this browser's localStorage; it
+// comes from the form, or from the page's own address (/?token=KEY, e.g. printed by `up`).
 "use strict";
 
 const KEY_STORAGE = "promptservo.apiKey";
@@ -39,7 +40,14 @@ const state = {
   source: null,
   reopenTimer: null,
   task: null,
+  busy: false, // the selected robot runs a task (from the stream's robot events)
+  frame: null, // the last frame event and when it arrived (this browser's clock)
+  frameAt: 0,
 };
+
+// A frame older than this with no task running means an idle robot: the simulator renders
+// its camera only while it servos, so the picture is simply the last one, not a frozen camera.
+const IDLE_AFTER_MS = 2000;
 
 class ApiError extends Error {
   constructor(status, message) {
@@ -180,7 +188,30 @@ function showFrame(f) {
   ui.live.src = f.image;
   ui.live.dataset.frameId = String(f.camera_frame_id);
   ui.live.classList.add("shown");
-  const parts = [`frame ${f.camera_frame_id}`, `${f.width}x${f.height}`, `age ${f.age_ms} ms`];
+  state.frame = f;
+  state.frameAt = Date.now();
+  describeFrame();
+}
+
+// The frame line, refreshed every second so that its age keeps counting between frames.
+function describeFrame() {
+  const f = state.frame;
+  if (!f) return;
+  const age = f.age_ms + (Date.now() - state.frameAt);
+  let ageText = `age ${Math.round(age)} ms`;
+  let liveness = "live";
+  if (age > IDLE_AFTER_MS) {
+    const secs = (age / 1000).toFixed(age < 10000 ? 1 : 0);
+    if (state.busy) {
+      liveness = "stalled";
+      ageText = `no new frame for ${secs} s while a task runs`;
+    } else {
+      liveness = "idle";
+      ageText = `robot idle (no task running): last frame ${secs} s ago`;
+    }
+  }
+  ui.frameInfo.dataset.liveness = liveness;
+  const parts = [`frame ${f.camera_frame_id}`, `${f.width}x${f.height}`, ageText];
   if (f.mask) {
     parts.push(`mask "${f.mask.prompt}" ${(100 * f.mask.coverage).toFixed(1)} %`);
     parts.push(`segmenter ${f.mask.latency_ms} ms`);
@@ -198,6 +229,8 @@ function showFrame(f) {
 }
 
 function showRobot(r) {
+  state.busy = Boolean(r.busy);
+  describeFrame();
   const bits = [r.connected ? "connected" : "not connected"];
   if (r.busy) bits.push(`busy with ${r.active_task}`);
   ui.robotState.textContent = bits.join(", ");
@@ -345,7 +378,23 @@ function saveKey(event) {
   openStream();
 }
 
+// Opening the page as /?token=KEY stores the key like the form does, then drops it from the
+// address bar (and so from the history and any link copied from it).
+function keyFromAddress() {
+  const params = new URLSearchParams(window.location.search);
+  if (!params.has("token")) return;
+  const key = (params.get("token") || "").trim();
+  params.delete("token");
+  const rest = params.toString();
+  window.history.replaceState(null, "", window.location.pathname + (rest ? `?${rest}` : ""));
+  if (!key) return;
+  state.key = key;
+  localStorage.setItem(KEY_STORAGE, key);
+  say("API key taken from the address and saved in this browser", "ok");
+}
+
 function init() {
+  keyFromAddress();
   ui.key.value = state.key;
   $("key-form").addEventListener("submit", saveKey);
   $("task-form").addEventListener("submit", startTask);
@@ -356,6 +405,7 @@ function init() {
   refreshServices();
   setInterval(refreshRobots, ROBOTS_EVERY_MS);
   setInterval(refreshServices, SERVICES_EVERY_MS);
+  setInterval(describeFrame, 1000);
 }
 
 init();
