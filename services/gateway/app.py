@@ -34,6 +34,7 @@ from services import __version__
 from services.bus.messages import TaskState
 from services.bus.observability import log_ids
 from services.gateway.bus import GatewayBus
+from services.gateway.artifacts import router as artifacts_router
 from services.gateway.dashboard import router as dashboard_router
 from services.gateway.metrics import GatewayMetrics, MetricsMiddleware
 from services.gateway.models import (
@@ -426,6 +427,7 @@ def create_app(
     app.include_router(router)
     app.include_router(segment_router)  # POST /v1/segment
     app.include_router(dashboard_router)  # GET /, /static/*, /v1/robots/{robot}/stream
+    app.include_router(artifacts_router)  # GET /v1/tasks/{id}/artifacts[/{name}]
 
     async def not_found(request: Request, exc: Exception) -> JSONResponse:
         return JSONResponse({"detail": str(exc)}, status_code=status.HTTP_404_NOT_FOUND)
