@@ -121,3 +121,16 @@ def test_overlay_caption_is_wrapped_not_clipped() -> None:
     rows_short = int((short[:, :, 0] != 100).any(axis=1).sum())
     rows_long = int((long[:, :, 0] != 100).any(axis=1).sum())
     assert rows_long >= 3 * rows_short > 0  # the caption grew downwards, on several lines
+
+
+def test_composer_overlay_shows_the_prompt_wrapped_to_the_width() -> None:
+    from services.composer.overlay import draw_overlay
+    from services.gateway.dashboard import _blank
+
+    img = np.full((100, 100, 3), 100, np.uint8)
+    plain = draw_overlay(img, None, _blank((100, 100)))
+    prompt = draw_overlay(img, None, _blank((100, 100)), prompt="the yellow banana on the left")
+    drawn_rows = np.flatnonzero((prompt != plain).any(axis=(1, 2)))
+    assert drawn_rows.size and drawn_rows.max() > 30  # more than one line of text
+    # nothing touches the right border column band the unwrapped text would have run into
+    assert (prompt[:, -3:] == plain[:, -3:]).all()

@@ -1,6 +1,7 @@
 """Salient-object metrics (MAE, S, weighted F, F and E curves) matching PySODMetrics 1.6.2.
 
-numpy, SciPy and OpenCV only: importing this package never imports torch.
+numpy, OpenCV and numba (compiled loops, cached on disk) only: importing this package never
+imports torch.
 """
 
 from services.segmenter.metrics.accumulator import RESULT_KEYS, SODMetrics
