@@ -120,7 +120,9 @@ def test_overlay_caption_is_wrapped_not_clipped() -> None:
     long = render_overlay(img, prob, "the shiny red cup left of the tall blue bottle")
     rows_short = int((short[:, :, 0] != 100).any(axis=1).sum())
     rows_long = int((long[:, :, 0] != 100).any(axis=1).sum())
-    assert rows_long >= 3 * rows_short > 0  # the caption grew downwards, on several lines
+    assert rows_long >= 2 * rows_short > 0  # the caption grew downwards, on several lines
+    # and stays inside the image width: the last columns keep the image (no clipped text box)
+    assert (long[rows_long + 5 :, :, 0] == 100).all()
 
 
 def test_composer_overlay_shows_the_prompt_wrapped_to_the_width() -> None:

@@ -152,7 +152,8 @@ def _listed(value: str | list[str]) -> list[str]:
 def run_segment_command(args: argparse.Namespace) -> int:
     import cv2
 
-    cv2.setLogLevel(2)  # errors only: a failed imread must not print a warning before ours
+    # errors only: a failed imread must not print a warning before ours
+    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)
     prompts = [check_prompt(p) for p in _listed(args.prompt)]
     images = _listed(args.image)
     pairs = pair_up(images, prompts)
