@@ -33,8 +33,8 @@ from fastapi.responses import JSONResponse
 from services import __version__
 from services.bus.messages import TaskState
 from services.bus.observability import log_ids
-from services.gateway.bus import GatewayBus
 from services.gateway.artifacts import router as artifacts_router
+from services.gateway.bus import GatewayBus
 from services.gateway.dashboard import router as dashboard_router
 from services.gateway.metrics import GatewayMetrics, MetricsMiddleware
 from services.gateway.models import (
