@@ -287,7 +287,11 @@ def build_specs(
                     *(["--rate-limit", args.rate_limit] if args.rate_limit is not None else []),
                     *flags("gateway"),
                 ],
-                env={ENV_SUPERVISOR_STATUS: str((Path(args.out) / STATUS_FILE).resolve())},
+                env={
+                    ENV_SUPERVISOR_STATUS: str((Path(args.out) / STATUS_FILE).resolve()),
+                    # the task artifacts the gateway serves are the sim's runs
+                    "PROMPTSERVO_ARTIFACTS": str(Path(args.out).resolve()),
+                },
                 ready=lambda: port_open(host, gport) and gw_live(),
             )
         )

@@ -114,6 +114,8 @@ class Frame:
     referent_id: int | None
     """The prompt's referent, marked in the top view when known."""
     scene: Scene
+    prompt: str = ""
+    """What the task asked for, written on the camera panel."""
 
 
 class FrameSink(Protocol):

@@ -91,7 +91,9 @@ class TopView:
 def _camera_panel(frame: Frame, height: int) -> NDArray[np.uint8]:
     img = frame.view.image
     if frame.composition is not None:
-        img = draw_overlay(img, frame.prob, frame.composition, show_text=True)
+        img = draw_overlay(
+            img, frame.prob, frame.composition, show_text=True, prompt=frame.prompt or None
+        )
     scale = height / img.shape[0]
     out = cv2.resize(
         img, (int(round(img.shape[1] * scale)), height), interpolation=cv2.INTER_LINEAR

@@ -435,6 +435,7 @@ class SimRobot:
             camera_footprint=cap.footprint,
             referent_id=None if run is None else run.referent_id,
             scene=cap.scene,
+            prompt="" if run is None else run.prompt,
         )
 
     def _record_still(self, title: str) -> None:
