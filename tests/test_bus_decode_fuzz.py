@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
 from typing import Any
 
 import numpy as np
@@ -33,7 +34,12 @@ from services.bus.messages import (
 
 VALID = [encode(m) for m in sample_messages()]
 TYPES: list[type[Message] | None] = [None, *MESSAGE_TYPES.values()]
-FUZZ = settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+FUZZ = settings(
+    max_examples=int(os.environ.get("PROMPTSERVO_FUZZ_EXAMPLES", "300")),
+    deadline=None,
+    suppress_health_check=[HealthCheck.too_slow],
+)
+"""300 examples per property in CI; docs/reliability.md has a run with many more."""
 
 
 def decodes_or_refuses(payload: Any, expected: type[Message] | None = None) -> Message | None:
