@@ -19,6 +19,7 @@ import shutil
 import socket
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from collections.abc import Iterator
@@ -126,7 +127,7 @@ def schemathesis_argv(base: str, max_examples: int, seed: int, report: Path | No
     argv += ["--continue-on-failure", "--workers", "1", "--request-timeout", "30"]
     argv += ["--suppress-health-check", "all", "--warnings", "off"]
     if report is not None:
-        argv += ["--report", "ndjson", "--report-dir", str(report)]
+        argv += ["--report", "ndjson", "--report-dir", str(report.resolve())]
     return argv
 
 
@@ -134,13 +135,14 @@ def run(
     max_examples: int, seed: int, report: Path | None = None, *, capture: bool = True
 ) -> tuple[int, str, float]:
     """``(exit status, schemathesis output, seconds)`` of one run (output "" unless captured)."""
-    with serve_gateway() as base:
+    with serve_gateway() as base, tempfile.TemporaryDirectory() as scratch:
         t0 = time.perf_counter()
-        proc = subprocess.run(
+        proc = subprocess.run(  # in a scratch folder: schemathesis keeps a cache in its cwd
             schemathesis_argv(base, max_examples, seed, report),
             capture_output=capture,
             text=True,
             timeout=3600,
+            cwd=scratch,
         )
         out = (proc.stdout or "") + (proc.stderr or "")
         return proc.returncode, out, time.perf_counter() - t0
