@@ -162,7 +162,8 @@ def test_unknown_constraints_are_named_with_the_valid_ones(
     ("prompt", "kind", "fragment"),
     [
         ("", "prompt_empty", "prompt is empty"),
-        ("  \t ", "prompt_empty", "prompt is empty"),
+        ("  \u3000 ", "prompt_empty", "prompt is empty"),
+        ("  \t ", "prompt_invalid", "control character U+0009"),
         (
             "x" * (MAX_PROMPT_LENGTH + 1),
             "prompt_too_long",

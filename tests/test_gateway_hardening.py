@@ -15,6 +15,7 @@ from services.bus.messages import JointState
 from services.gateway.app import create_app
 from services.gateway.bus import InMemoryBus
 from services.gateway.security import SecuritySettings, parse_rate_limit
+from services.gateway.settings import PROMPT_SPACE, prompt_problem
 
 KEY = "hardening-test-key-0123456789"
 
@@ -124,8 +125,12 @@ def test_the_openapi_pattern_matches_the_prompt_rule(client: TestClient) -> None
     spec = client.get("/openapi.json").json()
     pattern = spec["components"]["schemas"]["TaskCreate"]["properties"]["prompt"]["pattern"]
     ecma = pattern.replace("$", r"\Z")  # JSON Schema's "$" ends the input; Python's may not
-    ok, bad = ["the apple", " é ", "a"], ["", "   ", "a\x00", "b\n", "\x9f"]
-    assert all(re.search(ecma, p) for p in ok) and not any(re.search(ecma, p) for p in bad)
+    ecma = ecma.replace(r"\s", PROMPT_SPACE.replace("\v", "\\v"))  # ECMA-262's \s, not Python's
+    cases = ["the apple", " é ", "a", "", "   ", "a\x00", "b\n", "\x9f", "a\x1c", "\x85a"]
+    cases += ["\ufeff", "\ufeffa", "\u3000a\u00a0", "\u2028", "a\u200b"]
+    for prompt in cases:
+        schema_ok = re.search(ecma, prompt) is not None
+        assert schema_ok == (prompt_problem(prompt) is None), repr(prompt)
 
 
 def test_unkeyed_attempts_are_rate_limited(bus: InMemoryBus) -> None:

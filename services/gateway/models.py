@@ -24,6 +24,7 @@ from services.gateway.settings import (
     MAX_PROMPT_LENGTH,
     PROMPT_PATTERN,
     prompt_problem,
+    strip_prompt,
 )
 
 __all__ = [
@@ -123,15 +124,15 @@ class TaskCreate(BaseModel):
     @field_validator("prompt")
     @classmethod
     def _prompt(cls, value: str) -> str:
-        text = value.strip()
-        problem = prompt_problem(text)
+        problem = prompt_problem(value)
+        text = strip_prompt(value)
         if problem is not None:
             kind = (
-                "prompt_empty"
+                "prompt_invalid"
+                if "control character" in problem
+                else "prompt_empty"
                 if not text
                 else "prompt_too_long"
-                if len(text) > MAX_PROMPT_LENGTH
-                else "prompt_invalid"
             )
             raise _error(kind, problem)
         return text

@@ -36,7 +36,12 @@ from services.gateway.bus import (
     SegmentTimeout,
     SegmentUnavailable,
 )
-from services.gateway.settings import MAX_PROMPT_LENGTH, PROMPT_PATTERN, prompt_problem
+from services.gateway.settings import (
+    MAX_PROMPT_LENGTH,
+    PROMPT_PATTERN,
+    prompt_problem,
+    strip_prompt,
+)
 
 __all__ = [
     "DEFAULT_TIMEOUT_S",
@@ -137,8 +142,8 @@ def decode_image(data: bytes, *, max_pixels: int = MAX_PIXELS) -> np.ndarray:
 def check_prompt(prompt: str | None) -> str:
     """The prompt stripped; ``ValueError`` with what to send when empty, too long, or holding
     control characters."""
-    text = (prompt or "").strip()
-    problem = prompt_problem(text)
+    problem = prompt_problem(prompt or "")
+    text = strip_prompt(prompt or "")
     if problem is not None:
         raise ValueError(problem.replace("say what to look for", "say what to segment"))
     return text

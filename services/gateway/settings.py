@@ -24,6 +24,7 @@ __all__ = [
     "PROMPT_PATTERN",
     "GatewaySettings",
     "prompt_problem",
+    "strip_prompt",
 ]
 
 MAX_PROMPT_LENGTH: Final = 200
@@ -36,13 +37,35 @@ PROMPT_PATTERN: Final = r"^[^\x00-\x1f\x7f-\x9f]*[^\s\x00-\x1f\x7f-\x9f][^\x00-\
 :func:`prompt_problem` checks, so generated clients and fuzzers know it too)."""
 
 
-def prompt_problem(text: str) -> str | None:
-    """Why ``text`` (already stripped) cannot be a prompt, or None.
+PROMPT_SPACE: Final = (
+    " \t\n\v\f\r\u00a0\u1680\u2000\u2001\u2002\u2003\u2004\u2005\u2006\u2007\u2008"
+    "\u2009\u200a\u2028\u2029\u202f\u205f\u3000\ufeff"
+)
+"""What is stripped around a prompt: the white space of ECMA-262's ``\\s``, the one the OpenAPI
+``pattern`` uses. Python's ``str.strip()`` differs (it strips the controls U+001C-U+001F and
+U+0085, and keeps U+FEFF), which would accept prompts the schema refuses."""
 
-    Control characters (NUL, escapes, line breaks, category Cc) and lone surrogates (Cs) are
-    refused: a referring expression never holds them, and downstream they break logs, file
-    names and the tokenizer.
+
+def strip_prompt(value: str) -> str:
+    """``value`` without surrounding white space (:data:`PROMPT_SPACE`)."""
+    return value.strip(PROMPT_SPACE)
+
+
+def prompt_problem(raw: str) -> str | None:
+    """Why ``raw`` (as received) cannot be a prompt, or None; the prompt is then
+    :func:`strip_prompt` of it.
+
+    Control characters (NUL, escapes, tabs, line breaks: category Cc, anywhere, surrounding or
+    not) and lone surrogates (Cs) are refused: a referring expression never holds them, and
+    downstream they break logs, file names and the tokenizer.
     """
+    for i, ch in enumerate(raw):
+        if unicodedata.category(ch) in ("Cc", "Cs"):
+            return (
+                f"prompt holds the control character U+{ord(ch):04X} at position {i}; send "
+                "plain text (no NUL, escapes, tabs or line breaks)"
+            )
+    text = strip_prompt(raw)
     if not text:
         return "prompt is empty: say what to look for, e.g. 'the yellow banana'"
     if len(text) > MAX_PROMPT_LENGTH:
@@ -50,12 +73,6 @@ def prompt_problem(text: str) -> str | None:
             f"prompt has {len(text)} characters; at most {MAX_PROMPT_LENGTH} are accepted "
             "(a referring expression, not a paragraph)"
         )
-    for i, ch in enumerate(text):
-        if unicodedata.category(ch) in ("Cc", "Cs"):
-            return (
-                f"prompt holds the control character U+{ord(ch):04X} at position {i}; send "
-                "plain text (no NUL, escapes, tabs or line breaks)"
-            )
     return None
 
 
