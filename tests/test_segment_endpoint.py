@@ -210,7 +210,7 @@ def test_openapi_documents_both_upload_forms_and_the_png_answer(client: TestClie
     op = client.get("/openapi.json").json()["paths"]["/v1/segment"]["post"]
     body = op["requestBody"]["content"]
     assert {"multipart/form-data", "image/png", "image/jpeg"} <= set(body)
-    assert set(body["multipart/form-data"]["schema"]["required"]) == {"image", "prompt"}
+    assert set(body["multipart/form-data"]["schema"]["required"]) == {"image"}  # or ?prompt=
     assert "image/png" in op["responses"]["200"]["content"]
     assert {"422", "502", "503", "504"} <= set(op["responses"])
     assert {p["name"] for p in op["parameters"]} == {"prompt", "timeout_s"}

@@ -250,7 +250,7 @@ _REQUEST_BODY: Final[dict[str, Any]] = {
         "multipart/form-data": {
             "schema": {
                 "type": "object",
-                "required": ["image", "prompt"],
+                "required": ["image"],  # the prompt may come as ?prompt= instead
                 "properties": {
                     "image": {
                         "type": "string",
@@ -262,7 +262,10 @@ _REQUEST_BODY: Final[dict[str, Any]] = {
                         "minLength": 1,
                         "maxLength": MAX_PROMPT_LENGTH,
                         "pattern": PROMPT_PATTERN,
-                        "description": "What to segment, e.g. 'the yellow banana'",
+                        "description": (
+                            "What to segment, e.g. 'the yellow banana' (required here or in "
+                            "?prompt=; this field wins)"
+                        ),
                     },
                 },
             }
