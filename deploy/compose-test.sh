@@ -1,23 +1,56 @@
 #!/usr/bin/env bash
-# `make compose-test`: build the Docker stack of deploy/docker-compose.yml, drive one task
-# through the gateway with an API key, and tear everything down (volumes too), pass or fail.
+# `make compose-test`: the Docker stack for real, then multi-host faults across containers.
 #
-# Environment: COMPOSE_GPU=1 adds deploy/docker-compose.gpu.yml (the segmenter on a GPU);
+#   1. Docker: deploy/docker-setup.sh makes it usable (idempotent; installs and starts it only
+#      as root) and says which base images to build on (local ones when no registry answers).
+#      Where Docker cannot run, it fails loudly (status 3) and so does this script.
+#   2. Images: every image from deploy/Dockerfile (layer cache kept between runs); the
+#      segmenter with a CPU torch when a CPU wheel lies on local disk (pip's find-links).
+#   3. Stack: deploy/docker-compose.yml (+ the local-router overlay where eclipse/zenoh cannot
+#      be pulled): drive one task through the gateway with an API key, tear down.
+#   4. Faults: deploy/docker-compose.mtls.yml (mutual TLS + ACL, two segmenters on a network
+#      that reaches only the router): deploy/faults/run_faults.py kills one segmenter and cuts
+#      another off mid-task, tries containers without credentials, restarts the router.
+#
+# Environment: COMPOSE_GPU=1 adds deploy/docker-compose.gpu.yml to step 3;
+# COMPOSE_TEST_FAULTS=0 skips step 4; PROMPTSERVO_DOCKER_SETUP=0 skips the setup (your Docker);
 # PROMPTSERVO_GATEWAY_PORT / PROMPTSERVO_ROUTER_PORT pick the host ports (18000 / 17447);
-# COMPOSE_TEST_TIMEOUT bounds startup and the task, in seconds (300).
+# COMPOSE_TEST_TIMEOUT bounds each startup and task, in seconds (300). Prints the seconds of
+# every step; everything it started is removed, pass or fail (images stay: the layer cache).
 set -euo pipefail
 
 src="${BASH_SOURCE[0]}"
 [[ "$src" == */* ]] || src="./$src"
 here="$(cd "${src%/*}" && pwd)"
+root="$(cd "$here/.." && pwd)"
 project="promptservo-compose-test"
+faults_project="promptservo-compose-faults"
 timeout="${COMPOSE_TEST_TIMEOUT:-300}"
+zenoh_image="eclipse/zenoh:1.10.2"
+t_start=$SECONDS
 
+say() { echo "compose-test: $*" >&2; }
 fail() {
-    echo "compose-test: $*" >&2
+    {
+        echo
+        echo "=================================================================="
+        echo "compose-test: FAILED: $*"
+        echo "=================================================================="
+    } >&2
     exit 2
 }
+step() {
+    say "[$((SECONDS - t_start)) s] $*"
+}
 
+# ---- 1. Docker ------------------------------------------------------------------------------
+if [[ "${PROMPTSERVO_DOCKER_SETUP:-1}" != 0 ]]; then
+    base_env="$("$BASH" "$here/docker-setup.sh")" \
+        || fail "Docker is not usable here (deploy/docker-setup.sh said why, above). Without \
+Docker, tests/test_compose.py still checks the compose files and runs the same topology as \
+local processes."
+    export "PROMPTSERVO_PYTHON_IMAGE=$(printf '%s\n' "$base_env" | sed -n 's/^PYTHON_IMAGE=//p')"
+fi
 command -v docker >/dev/null 2>&1 \
     || fail "docker is not installed. make compose-test needs Docker with Compose v2; without \
 it, tests/test_compose.py checks the compose files and runs the same topology as local processes."
@@ -29,9 +62,36 @@ fi
 docker compose version >/dev/null 2>&1 \
     || fail "Docker Compose v2 (\`docker compose\`) is not available; install the compose plugin."
 command -v python3 >/dev/null 2>&1 || fail "python3 is needed to drive the task (deploy/drive_task.py)."
+# The classic builder: BuildKit's frontends cannot be pulled without a registry, and there is
+# no buildx plugin here; the Dockerfile needs nothing BuildKit-only.
+export DOCKER_BUILDKIT="${DOCKER_BUILDKIT:-0}"
+
+# ---- 2. the segmenter's torch ----------------------------------------------------------------
+# A CPU build of torch from a folder pip already knows (find-links), copied into the build
+# context (deploy/wheels/, git-ignored), with the torchvision that pairs with it.
+if [[ -z "${PROMPTSERVO_TORCH_REQUIREMENTS:-}" ]]; then
+    links="$(pip config list 2>/dev/null | sed -n "s/.*find-links='\(.*\)'/\1/p" | tr ' ' '\n')"
+    links="$links"$'\n'"${PIP_FIND_LINKS:-}"
+    wheel=""
+    while read -r dir; do
+        [[ -n "$dir" && -d "$dir" ]] || continue
+        wheel="$(ls "$dir"/torch-*+cpu-cp311-*.whl 2>/dev/null | sort -V | tail -n 1)"
+        [[ -n "$wheel" ]] && break
+    done <<<"$links"
+    if [[ -n "$wheel" ]]; then
+        version="$(basename "$wheel" | cut -d- -f2)"               # 2.13.0+cpu
+        minor="$(echo "$version" | cut -d. -f2)"
+        tv="0.$((minor + 15)).0"                                     # torch 2.13 <-> torchvision 0.28
+        cmp -s "$wheel" "$here/wheels/$(basename "$wheel")" || cp "$wheel" "$here/wheels/"
+        export PROMPTSERVO_TORCH_REQUIREMENTS="torch==$version torchvision==$tv"
+    else
+        say "no CPU torch wheel on local disk: the segmenter gets PyPI's torch (a CUDA build)"
+    fi
+fi
+say "segmenter torch: ${PROMPTSERVO_TORCH_REQUIREMENTS:-PyPI default}"
 
 tmp="$(mktemp -d)"
-chmod 700 "$tmp"  # private folder; the key file itself must be readable by the container's user
+chmod 700 "$tmp"  # private folder; the files inside must be readable by the container's user
 python3 -c 'import secrets; print("# compose-test key"); print(secrets.token_urlsafe(32))' \
     >"$tmp/api-keys"
 chmod 644 "$tmp/api-keys"
@@ -41,11 +101,20 @@ export PROMPTSERVO_GATEWAY_PORT="${PROMPTSERVO_GATEWAY_PORT:-18000}"
 export PROMPTSERVO_ROUTER_PORT="${PROMPTSERVO_ROUTER_PORT:-17447}"
 
 files=(-f "$here/docker-compose.yml")
+if ! docker image inspect "$zenoh_image" >/dev/null 2>&1 \
+    && ! timeout 30 docker pull -q "$zenoh_image" >/dev/null 2>&1; then
+    say "cannot pull $zenoh_image: the router is the project's own (docker-compose.local-router.yml)"
+    files+=(-f "$here/docker-compose.local-router.yml")
+fi
 if [[ "${COMPOSE_GPU:-0}" == 1 ]]; then
     files+=(-f "$here/docker-compose.gpu.yml")
 fi
 compose() {
     docker compose -p "$project" "${files[@]}" "$@"
+}
+faults_compose() {
+    PROMPTSERVO_CERTS="$tmp/certs" docker compose -p "$faults_project" \
+        -f "$here/docker-compose.mtls.yml" "$@"
 }
 
 cleanup() {
@@ -54,23 +123,55 @@ cleanup() {
         echo "compose-test: FAILED (status $rc); the services' last log lines:" >&2
         compose ps -a >&2 || true
         compose logs --no-color --tail 60 >&2 || true
+        faults_compose ps -a >&2 2>/dev/null || true
+        faults_compose logs --no-color --tail 40 >&2 2>/dev/null || true
     fi
     echo "compose-test: tearing down" >&2
-    compose down --volumes --remove-orphans --timeout 20 >&2 || true
+    compose down --volumes --remove-orphans --timeout 20 >&2 2>/dev/null || true
+    faults_compose down --volumes --remove-orphans --timeout 20 >&2 2>/dev/null || true
     rm -rf "$tmp"
+    echo "compose-test: $([[ $rc -eq 0 ]] && echo passed || echo FAILED) in $((SECONDS - t_start)) s" >&2
     exit "$rc"
 }
 trap cleanup EXIT
 
-echo "compose-test: building the images" >&2
+# ---- 2. images ------------------------------------------------------------------------------
+step "building the images (base ${PROMPTSERVO_PYTHON_IMAGE:-python:3.11-slim})"
 compose build
-echo "compose-test: starting the stack and waiting until every service is healthy" >&2
+docker images --format '{{.Repository}}:{{.Tag}} {{.Size}}' | grep '^promptservo/' | sort >&2
+
+# ---- 3. the stack ---------------------------------------------------------------------------
+step "starting the stack and waiting until every service is healthy"
 compose up --detach --wait --wait-timeout "$timeout"
 compose ps >&2
+step "driving a task through the gateway"
 python3 "$here/drive_task.py" \
     --url "http://127.0.0.1:${PROMPTSERVO_GATEWAY_PORT}" \
     --key-file "$tmp/api-keys" \
     --check-auth \
     --ready-timeout "$timeout" \
     --timeout "$timeout"
-echo "compose-test: passed" >&2
+compose down --volumes --remove-orphans --timeout 20 >&2
+step "the stack passed and is down"
+
+# ---- 4. faults across containers and networks ----------------------------------------------
+if [[ "${COMPOSE_TEST_FAULTS:-1}" != 0 ]]; then
+    step "mutual TLS: certificates, the stack with two segmenters on their own network"
+    "$BASH" "$here/zenoh/make-certs.sh" --out "$tmp/certs" >/dev/null
+    chmod 700 "$tmp/certs"
+    chmod 644 "$tmp/certs"/*.key  # readable by uid 10001 in the containers; the folder is private
+    # The router image: compose-test's own when eclipse/zenoh is absent (built in step 2).
+    faults_compose build router
+    faults_compose up --detach --wait --wait-timeout "$timeout"
+    faults_compose ps >&2
+    step "faults: kill, disconnect, no credentials, router restart"
+    python3 "$here/faults/run_faults.py" \
+        --project "$faults_project" \
+        --url "http://127.0.0.1:${PROMPTSERVO_GATEWAY_PORT}" \
+        --key-file "$tmp/api-keys" \
+        --certs "$tmp/certs" \
+        --timeout "$timeout"
+    faults_compose down --volumes --remove-orphans --timeout 20 >&2
+    step "faults passed"
+fi
+say "passed"

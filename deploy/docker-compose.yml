@@ -17,6 +17,15 @@
 
 name: promptservo
 
+# Every image builds from the one deploy/Dockerfile; its build arguments pick the service, its
+# pyproject extra and the base (PROMPTSERVO_PYTHON_IMAGE, default python:3.11-slim; the
+# segmenter's torch: PROMPTSERVO_TORCH_REQUIREMENTS, default PyPI's). Where eclipse/zenoh cannot
+# be pulled, deploy/docker-compose.local-router.yml swaps in the project's own router.
+
+x-build-args: &build-args
+  ZENOH_VERSION: 1.10.2
+  PYTHON_IMAGE: ${PROMPTSERVO_PYTHON_IMAGE:-python:3.11-slim}
+
 x-service: &service
   restart: unless-stopped
   init: true
@@ -55,9 +64,12 @@ services:
     <<: *service
     build:
       context: ..
-      dockerfile: services/segmenter/Dockerfile
+      dockerfile: deploy/Dockerfile
       args:
-        ZENOH_VERSION: 1.10.2
+        <<: *build-args
+        SERVICE: segmenter
+        EXTRA: segmenter
+        TORCH_REQUIREMENTS: ${PROMPTSERVO_TORCH_REQUIREMENTS:-}
     image: promptservo/segmenter:latest
     # The shipped model baked into the image (models/tabletop-tiny); no --instance, so every
     # replica of `--scale segmenter=N` names itself segmenter-<container>-<pid>.
@@ -89,9 +101,11 @@ services:
     <<: *service
     build:
       context: ..
-      dockerfile: services/composer/Dockerfile
+      dockerfile: deploy/Dockerfile
       args:
-        ZENOH_VERSION: 1.10.2
+        <<: *build-args
+        SERVICE: composer
+        EXTRA: composer
     image: promptservo/composer:latest
     command:
       - composer
@@ -116,9 +130,11 @@ services:
     <<: *service
     build:
       context: ..
-      dockerfile: services/servo/Dockerfile
+      dockerfile: deploy/Dockerfile
       args:
-        ZENOH_VERSION: 1.10.2
+        <<: *build-args
+        SERVICE: servo
+        EXTRA: servo
     image: promptservo/servo:latest
     command:
       - servo
@@ -143,9 +159,11 @@ services:
     <<: *service
     build:
       context: ..
-      dockerfile: services/sim/Dockerfile
+      dockerfile: deploy/Dockerfile
       args:
-        ZENOH_VERSION: 1.10.2
+        <<: *build-args
+        SERVICE: sim
+        EXTRA: sim
     image: promptservo/sim:latest
     # One simulated arm over the scene seed:5 (a lemon, a marker, a banana); each task's video,
     # error plot and report go to the sim-runs volume.
@@ -183,9 +201,12 @@ services:
     <<: *service
     build:
       context: ..
-      dockerfile: services/gateway/Dockerfile
+      dockerfile: deploy/Dockerfile
       args:
-        ZENOH_VERSION: 1.10.2
+        <<: *build-args
+        SERVICE: gateway
+        EXTRA: gateway
+        HEALTHCHECK_URL: http://127.0.0.1:8000/healthz
     image: promptservo/gateway:latest
     # The REST API and its own /metrics and /healthz on port 8000. A task needs a live
     # segmenter, composer and servo; until they are up the API answers 503 with Retry-After.

@@ -6,26 +6,34 @@ names it in its ``HEALTHCHECK`` and in ``deploy/docker-compose.yml``. Standard l
 the same check runs in the torch image, the slim images and on a plain host (the tests run it
 against the services started as local processes).
 
-Usage: ``promptservo-healthcheck [URL]``. Without a URL it asks
+Usage: ``promptservo-healthcheck [URL]``. Without a URL it asks ``$PROMPTSERVO_HEALTHCHECK_URL``
+when that is set (the image's build argument ``HEALTHCHECK_URL``), else
 ``http://127.0.0.1:$PROMPTSERVO_METRICS_PORT/healthz``, the endpoint ``--metrics-port`` serves;
-the gateway serves ``/healthz`` on its HTTP port, so its check names that URL.
+the gateway serves ``/healthz`` on its HTTP port, so its check names that URL. A
+``tcp://HOST:PORT`` URL only checks that the port accepts a connection: the router image
+(``promptservo router`` has no HTTP endpoint) is healthy once it listens.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import socket
 import sys
 import urllib.error
 import urllib.request
 from collections.abc import Mapping, Sequence
 
 METRICS_PORT_ENV = "PROMPTSERVO_METRICS_PORT"
+URL_ENV = "PROMPTSERVO_HEALTHCHECK_URL"
 TIMEOUT_S = 3.0
 
 
 def default_url(env: Mapping[str, str]) -> str:
-    """The ``/healthz`` of the metrics server this container's service runs."""
+    """``$PROMPTSERVO_HEALTHCHECK_URL``, else the ``/healthz`` of the container's metrics port."""
+    url = env.get(URL_ENV, "").strip()
+    if url:
+        return url
     port = env.get(METRICS_PORT_ENV, "").strip()
     if not port.isdigit() or int(port) == 0:
         raise ValueError(
@@ -37,7 +45,19 @@ def default_url(env: Mapping[str, str]) -> str:
 
 
 def check(url: str, timeout: float = TIMEOUT_S) -> str | None:
-    """``None`` when ``url`` answers 200 with ``{"status": "ok"}``, else why not."""
+    """``None`` when ``url`` answers 200 with ``{"status": "ok"}``, else why not.
+
+    ``tcp://HOST:PORT``: ``None`` when the port accepts a connection.
+    """
+    if url.startswith("tcp://"):
+        host, _, port = url[len("tcp://") :].rstrip("/").rpartition(":")
+        if not host or not port.isdigit():
+            return f"{url}: expected tcp://HOST:PORT"
+        try:
+            with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout):
+                return None
+        except OSError as exc:
+            return f"{url} refused a connection: {exc}"
     try:
         with urllib.request.urlopen(url, timeout=timeout) as resp:
             code, body = resp.status, resp.read()

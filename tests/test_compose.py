@@ -1,15 +1,16 @@
-"""deploy/: the Dockerfiles and compose files checked against the code, and the compose topology
+"""deploy/: the Dockerfile and compose files checked against the code, and the compose topology
 run as local processes.
 
-Docker cannot run in the test environment (``make compose-test`` runs the real stack where it
-can), so this module checks what Docker would otherwise find out:
+``make compose-test`` runs the real stack where Docker runs (deploy/compose-test.sh); this
+module checks, without Docker, what Docker would otherwise find out:
 
-* statically: every service builds from its own Dockerfile, whose entrypoint and the compose
-  ``command:`` resolve to a real ``promptservo`` subcommand that the real CLI parser accepts
-  with every flag given; every environment variable is one the code reads; ports, health checks,
-  volumes, secrets and ``depends_on`` agree; each service imports with only its pyproject extra
-  installed (torch and the other extras' packages blocked by a meta-path hook); the GPU overlay
-  changes nothing but the device;
+* statically: every image builds from the one ``deploy/Dockerfile`` with its build arguments;
+  the entrypoint's default command and the compose ``command:`` resolve to a real
+  ``promptservo`` subcommand that the real CLI parser accepts with every flag given; every
+  environment variable is one the code reads; ports, health checks, volumes, secrets and
+  ``depends_on`` agree; each service imports with only its pyproject extra installed (torch and
+  the other extras' packages blocked by a meta-path hook); the GPU and local-router overlays
+  change nothing but what they say; the mutual-TLS stack mounts each service only its own key;
 * dynamically: the compose file's own commands, translated (the ``router`` hostname to
   127.0.0.1, container ports to free ports, volume and secret paths to a temporary folder), are
   started as local processes next to a real Zenoh router, each service again with only its extra
@@ -56,12 +57,16 @@ ROOT = Path(__file__).resolve().parents[1]
 DEPLOY = ROOT / "deploy"
 COMPOSE = DEPLOY / "docker-compose.yml"
 GPU_OVERLAY = DEPLOY / "docker-compose.gpu.yml"
+LOCAL_ROUTER = DEPLOY / "docker-compose.local-router.yml"
+MTLS = DEPLOY / "docker-compose.mtls.yml"
+DOCKERFILE = DEPLOY / "Dockerfile"
+ENTRYPOINT_SCRIPT = DEPLOY / "entrypoint.sh"
 PY = sys.executable
 SERVICES = ("segmenter", "composer", "servo", "sim", "gateway")
 BUS_SERVICES = ("segmenter", "composer", "servo", "sim")
 ROUTER_HOST, ROUTER_PORT = "router", 7447
 METRICS_PORT = 9100
-ENTRYPOINT = ["python", "-m", "services"]
+ENTRYPOINT = ["/usr/local/bin/promptservo-entrypoint"]
 HEALTHCHECK_BIN = "/usr/local/bin/promptservo-healthcheck"
 RESTART_POLICIES = ("always", "unless-stopped", "on-failure")
 SUBCOMMAND = {s: [s] for s in SERVICES} | {"sim": ["sim", "serve"]}
@@ -176,7 +181,7 @@ class Dockerfile:
     args: dict[str, str] = field(default_factory=dict)
 
     @classmethod
-    def read(cls, path: Path) -> Dockerfile:
+    def read(cls, path: Path, build_args: Mapping[str, str] | None = None) -> Dockerfile:
         lines: list[str] = []
         pending = ""
         for line in path.read_text().splitlines():
@@ -197,6 +202,7 @@ class Dockerfile:
             if kw == "ARG" and "=" in rest:
                 k, v = rest.split("=", 1)
                 args.setdefault(k, v)
+        args |= {str(k): str(v) for k, v in (build_args or {}).items()}
         return cls(path, out, args)
 
     def all(self, keyword: str) -> list[str]:
@@ -224,7 +230,7 @@ class Dockerfile:
         for rest in self.final("ENV"):
             for item in shlex.split(rest):
                 k, _, v = item.partition("=")
-                out[k] = v
+                out[k] = self.resolve(v)
         return out
 
     def copies(self) -> dict[str, str]:
@@ -239,6 +245,10 @@ class Dockerfile:
                 out[dest if len(sources) == 1 else f"{dest.rstrip('/')}/{Path(s).name}"] = s
         return out
 
+    def copies_inverse(self) -> dict[str, str]:
+        """Repository path -> container path of the last stage's ``COPY`` from the context."""
+        return {src: dest for dest, src in self.copies().items()}
+
     def context_sources(self) -> list[str]:
         """Every path any stage copies from the build context."""
         out = []
@@ -250,12 +260,17 @@ class Dockerfile:
         return out
 
 
-def dockerfile(name: str) -> Dockerfile:
-    return Dockerfile.read(ROOT / "services" / name / "Dockerfile")
+def dockerfile(name: str, svc: Mapping[str, Any] | None = None) -> Dockerfile:
+    """deploy/Dockerfile as compose builds the image of service ``name`` (its build args)."""
+    svc = svc if svc is not None else service(name)
+    build = svc["build"]
+    assert (COMPOSE.parent / build["context"]).resolve() == ROOT, name
+    assert (ROOT / build["dockerfile"]).resolve() == DOCKERFILE, name
+    return Dockerfile.read(DOCKERFILE, build.get("args") or {})
 
 
 def installed_extra(df: Dockerfile) -> str:
-    runs = " ".join(df.all("RUN"))
+    runs = df.resolve(" ".join(df.all("RUN")))
     extras = re.findall(r"""["']?\.\[([a-z,]+)\]["']?""", runs)
     assert len(extras) == 1, f"{df.path}: install exactly one extra, '.[<name>]' ({extras})"
     return extras[0]
@@ -452,15 +467,15 @@ def test_the_router_is_the_official_image_of_the_zenoh_the_services_use() -> Non
 @pytest.mark.parametrize("name", SERVICES)
 def test_each_service_builds_from_its_dockerfile_with_a_real_command(name: str) -> None:
     svc = service(name)
-    assert (COMPOSE.parent / svc["build"]["context"]).resolve() == ROOT
-    assert svc["build"]["dockerfile"] == f"services/{name}/Dockerfile"
-    assert (ROOT / svc["build"]["dockerfile"]).is_file()
     df = dockerfile(name)
+    assert df.args["SERVICE"] == name and df.env()["PROMPTSERVO_SERVICE"] == name
     assert df.exec_form("ENTRYPOINT") == ENTRYPOINT
+    assert df.copies()[ENTRYPOINT[0]] == "deploy/entrypoint.sh"
+    assert df.exec_form("CMD") == [], "no CMD: the entrypoint runs the image's own service"
     assert (ROOT / "services" / "__main__.py").is_file()
     for where, command in (
         ("compose", [str(c) for c in svc["command"]]),
-        (f"{df.path.name} CMD", df.exec_form("CMD")),
+        ("the entrypoint's default", entrypoint_command(df.env())),
     ):
         args = parse(command, f"{name} ({where})")
         assert command[: len(SUBCOMMAND[name])] == SUBCOMMAND[name]
@@ -473,6 +488,35 @@ def test_each_service_builds_from_its_dockerfile_with_a_real_command(name: str) 
         assert args.zenoh_config is None or (ROOT / args.zenoh_config).is_file()
     assert svc["restart"] in RESTART_POLICIES
     assert svc.get("init") is True, "init: true reaps children and forwards SIGTERM"
+
+
+def entrypoint_command(env: Mapping[str, str], *argv: str) -> list[str]:
+    """What deploy/entrypoint.sh runs, through a stand-in ``python`` that prints its argv."""
+    with __import__("tempfile").TemporaryDirectory() as tmp:
+        fake = Path(tmp) / "python"
+        fake.write_text('#!/bin/sh\nfor a in "$@"; do printf "%s\\n" "$a"; done\n')
+        fake.chmod(0o755)
+        sh = shutil.which("sh") or "/bin/sh"
+        out = subprocess.run(
+            [sh, str(ENTRYPOINT_SCRIPT), *argv],
+            capture_output=True,
+            text=True,
+            env={**env, "PATH": f"{tmp}:/usr/bin:/bin"},
+            timeout=10,
+        )
+    assert out.returncode == 0, out.stderr
+    words = out.stdout.splitlines()
+    assert words[:2] == ["-m", "services"], words
+    return words[2:]
+
+
+def test_the_entrypoint_passes_arguments_through() -> None:
+    env = {"PROMPTSERVO_SERVICE": "composer"}
+    assert entrypoint_command(env, "segmenter", "--help") == ["segmenter", "--help"]
+    assert entrypoint_command(env, "a b", "") == ["a b", ""]  # quoting survives
+    router = entrypoint_command({"PROMPTSERVO_SERVICE": "router"})
+    args = parse(router, "router (the entrypoint's default)")
+    assert router[0] == "router" and args.listen == [f"tcp/0.0.0.0:{ROUTER_PORT}"]
 
 
 @pytest.mark.parametrize("name", BUS_SERVICES)
@@ -500,13 +544,12 @@ def test_the_gateway_health_check_and_port_agree() -> None:
     assert [p[2] for p in published(svc)] == [args.port]
     df = dockerfile("gateway")
     (check,) = df.final("HEALTHCHECK")
-    port = int(df.env()["PROMPTSERVO_GATEWAY_PORT"])
-    assert json.loads(check.split("CMD", 1)[1]) == [
-        "python",
-        HEALTHCHECK_BIN,
-        f"http://127.0.0.1:{port}/healthz",
-    ]
-    assert df.env()["PROMPTSERVO_GATEWAY_HOST"] == "0.0.0.0"
+    assert json.loads(check.split("CMD", 1)[1]) == ["python", HEALTHCHECK_BIN]
+    # the image's own check (no URL argument) asks what the build argument names
+    assert df.env()["PROMPTSERVO_HEALTHCHECK_URL"] == f"http://127.0.0.1:{args.port}/healthz"
+    check_env = load_script("healthcheck").default_url
+    assert check_env(df.env()) == f"http://127.0.0.1:{args.port}/healthz"
+    assert check_env(dockerfile("sim").env()) == f"http://127.0.0.1:{METRICS_PORT}/healthz"
 
 
 def test_published_ports_default_to_the_loopback() -> None:
@@ -522,7 +565,9 @@ def code_text() -> str:
 
 
 def read_by_the_code(name: str) -> bool:
-    return re.search(rf"""["']{re.escape(name)}["']""", code_text()) is not None
+    if re.search(rf"""["']{re.escape(name)}["']""", code_text()):
+        return True
+    return re.search(rf"\$\{{?{re.escape(name)}\b", ENTRYPOINT_SCRIPT.read_text()) is not None
 
 
 def test_every_environment_variable_is_one_the_code_reads() -> None:
@@ -604,12 +649,22 @@ def test_dependencies_wait_for_a_healthy_router_and_every_service_has_a_health_c
 
 
 def test_the_segmenter_runs_the_baked_in_model() -> None:
+    from services.segmenter.inference import DEFAULT_MODEL_DIR
+
     args = parse([str(c) for c in service("segmenter")["command"]], "segmenter")
     df = dockerfile("segmenter")
-    model = df.env()["PROMPTSERVO_MODEL"]
-    copies = df.copies()
-    assert model in copies, f"the image must COPY the model to {model}: {copies}"
-    src = ROOT / copies[model]
+    assert "PROMPTSERVO_MODEL" not in df.env(), "the image's model is the code's default"
+    # the code finds its model next to services/: in the image, /app/models/<name>
+    app = PurePosixPath(df.copies_inverse()["services"])
+    model = app.parent / DEFAULT_MODEL_DIR.relative_to(ROOT).as_posix()
+    assert "COPY --from=build /stage/models /app/models" in [f"COPY {c}" for c in df.final("COPY")]
+    assert "models/ /stage/models/" in df.all("COPY")
+    assert any(
+        '[ "${SERVICE}" != segmenter ]' in r and "rm -rf /stage/models/*" in r
+        for r in df.all("RUN")
+    ), "only the segmenter image carries the model"
+    assert str(model).startswith("/app/models/")
+    src = ROOT / DEFAULT_MODEL_DIR.relative_to(ROOT)
     assert (src / "config.json").is_file()
     weights = src / "model.safetensors"
     assert weights.is_file() and weights.stat().st_size > 100_000, "weights (not a pointer)"
@@ -621,11 +676,8 @@ def test_the_segmenter_runs_the_baked_in_model() -> None:
 @pytest.mark.parametrize("name", SERVICES)
 def test_each_dockerfile_is_non_root_healthy_and_installs_only_its_extra(name: str) -> None:
     df = dockerfile(name)
-    base = df.base_image()
-    if name == "segmenter":
-        assert re.fullmatch(r"pytorch/pytorch:2\.\d+\.\d+-cuda12\.\d+-cudnn9-runtime", base), base
-    else:
-        assert base == "python:3.11-slim", base
+    assert Dockerfile.read(DOCKERFILE).base_image() == "python:3.11-slim", "the default base"
+    assert df.args["PYTHON_IMAGE"] in ("python:3.11-slim", ""), df.args  # compose's default
     assert installed_extra(df) == name
     torchless = not any(
         canonicalize_name(Requirement(r).name) == "torch" for r in extra_requirements(name)
@@ -645,7 +697,7 @@ def test_each_dockerfile_is_non_root_healthy_and_installs_only_its_extra(name: s
         files = [path] if path.is_file() else [p for p in path.rglob("*") if p.is_file()]
         kept = [p for p in files if not dockerignored(p.relative_to(ROOT).as_posix())]
         assert kept, f"{df.path}: COPY {src}: .dockerignore excludes all of it"
-        if src in ("pyproject.toml", "README.md", "deploy/healthcheck.py"):
+        if src in ("pyproject.toml", "README.md", "deploy/healthcheck.py", "deploy/entrypoint.sh"):
             assert kept == files, f".dockerignore excludes {src}"
 
 
@@ -720,17 +772,27 @@ def load_script(name: str) -> Any:
     return mod
 
 
-def _compose_test(path: Path) -> subprocess.CompletedProcess[str]:
+def _compose_test(path: Path, **env: str) -> subprocess.CompletedProcess[str]:
     bash = shutil.which("bash")
     assert bash is not None
-    env = {"PATH": str(path), "HOME": str(path)}
+    env = {"PATH": str(path), "HOME": str(path), **env}
     return subprocess.run(
         [bash, str(DEPLOY / "compose-test.sh")], capture_output=True, text=True, env=env, timeout=30
     )
 
 
+def test_compose_test_fails_loudly_where_docker_cannot_run(tmp_path: Path) -> None:
+    # nothing on PATH: docker-setup.sh can neither find nor install Docker (nor, off root,
+    # start it); the failure is a banner, not a line that scrolls past, and the status is not 0
+    out = _compose_test(tmp_path)
+    assert out.returncode == 2, out
+    assert "DOCKER IS NOT AVAILABLE" in out.stderr and "=====" in out.stderr, out.stderr
+    assert "compose-test: FAILED: Docker is not usable here" in out.stderr
+    assert "tests/test_compose.py" in out.stderr
+
+
 def test_compose_test_fails_clearly_without_docker(tmp_path: Path) -> None:
-    out = _compose_test(tmp_path)  # nothing on PATH: no docker
+    out = _compose_test(tmp_path, PROMPTSERVO_DOCKER_SETUP="0")  # nothing on PATH: no docker
     assert out.returncode == 2, out
     assert "docker is not installed" in out.stderr and "tests/test_compose.py" in out.stderr
     for tool in ("grep", "tail"):
@@ -741,12 +803,100 @@ def test_compose_test_fails_clearly_without_docker(tmp_path: Path) -> None:
         "echo 'Cannot connect to the Docker daemon at unix:///var/run/docker.sock.'\nexit 1\n"
     )
     docker.chmod(0o755)
-    out = _compose_test(tmp_path)
+    out = _compose_test(tmp_path, PROMPTSERVO_DOCKER_SETUP="0")
     assert out.returncode == 2, out
     assert "the Docker daemon is not reachable (Cannot connect to the Docker daemon" in out.stderr
     makefile = (ROOT / "Makefile").read_text()
     assert re.search(r"^compose-test:\n\tbash deploy/compose-test\.sh$", makefile, re.M)
     assert re.search(r"^\.PHONY:.*\bcompose-test\b", makefile, re.M)
+
+
+def test_the_local_router_overlay_builds_the_projects_router_with_the_same_zenoh() -> None:
+    merged = load_compose(COMPOSE, LOCAL_ROUTER)
+    router = merged["services"]["router"]
+    assert router["image"].startswith("promptservo/router")
+    df = dockerfile("router", router)
+    assert (df.args["SERVICE"], installed_extra(df)) == ("router", "bus")
+    assert df.args["ZENOH_VERSION"] == service("router")["image"].partition(":")[2]
+    assert not any(
+        canonicalize_name(Requirement(r).name) == "torch" for r in extra_requirements("bus")
+    )
+    args = parse([str(c) for c in router["command"]], "router (local overlay)")
+    assert args.listen == [f"tcp/0.0.0.0:{ROUTER_PORT}"] and args.no_multicast
+    test = health_test(router)
+    assert test == ["python", HEALTHCHECK_BIN, f"tcp://127.0.0.1:{ROUTER_PORT}"]
+    assert df.env()["PROMPTSERVO_HEALTHCHECK_URL"] == f"tcp://127.0.0.1:{ROUTER_PORT}"
+    # everything else of the router (ports, restart, init) is the base file's
+    assert published(router) == published(service("router"))
+    others = {k: v for k, v in merged["services"].items() if k != "router"}
+    assert others == {k: v for k, v in compose()["services"].items() if k != "router"}
+
+
+def test_the_healthcheck_tcp_url_asks_only_whether_the_port_listens() -> None:
+    check = load_script("healthcheck").check
+    with socket.socket() as srv:
+        srv.bind(("127.0.0.1", 0))
+        srv.listen(1)
+        port = srv.getsockname()[1]
+        assert check(f"tcp://127.0.0.1:{port}", 2.0) is None
+    assert "refused" in (check(f"tcp://127.0.0.1:{port}", 2.0) or "")
+    assert "expected tcp://HOST:PORT" in (check("tcp://nohost", 1.0) or "")
+
+
+@functools.cache
+def mtls() -> dict[str, Any]:
+    return load_compose(MTLS, env={"PROMPTSERVO_CERTS": "/certs"})
+
+
+def test_the_mtls_stack_runs_every_service_over_mutual_tls_with_only_its_own_key() -> None:
+    model = mtls()
+    svcs = model["services"]
+    assert set(svcs) == {"router", "segmenter-a", "segmenter-b", "composer", "servo", "sim",
+                         "gateway"}  # fmt: skip
+    router = svcs["router"]
+    rargs = parse([str(c) for c in router["command"]], "mtls router")
+    assert rargs.zenoh_config == "deploy/zenoh/router-mtls.json5"
+    assert rargs.listen == [f"tls/0.0.0.0:{ROUTER_PORT}"]
+    for name, svc in svcs.items():
+        mounts = {}
+        for v in svc.get("volumes") or []:
+            src, dst, mode = v.rsplit(":", 2)
+            assert mode == "ro", f"{name}: mount {v} read-only"
+            mounts[dst] = src
+        args = parse([str(c) for c in svc["command"]], f"mtls {name}")
+        assert args.zenoh_config and (ROOT / args.zenoh_config).is_file(), name
+        assert f"/data/{args.zenoh_config}" in mounts, f"{name} does not mount its config"
+        cfg = (ROOT / args.zenoh_config).read_text()
+        named = set(re.findall(r'"(deploy/zenoh/certs/[^"]+)"', cfg))
+        certs = {d for d in mounts if "/certs/" in d}
+        assert certs == {f"/data/{n}" for n in named}, f"{name} mounts {certs}, names {named}"
+        ident = "router" if name == "router" else name.split("-")[0]
+        for d in certs:
+            assert PurePosixPath(d).stem in ("ca", ident), f"{name} holds another's key: {d}"
+            assert mounts[d].startswith("/certs/"), mounts[d]
+        assert not any(d.endswith("ca.key") for d in mounts), f"{name} must not hold the CA key"
+        if name != "router":
+            assert args.connect == [f"tls/{ROUTER_HOST}:{ROUTER_PORT}"], (name, args.connect)
+            assert "enable_mtls: true" in cfg
+    for seg in ("segmenter-a", "segmenter-b"):
+        assert svcs[seg]["networks"] == ["gpu"], "the segmenters reach only the router"
+        assert "lease: 1000" in (ROOT / "deploy/zenoh/client-segmenter-remote.json5").read_text()
+    assert set(router["networks"]) == {"robot", "gpu"}
+    assert all(svcs[n]["networks"] == ["robot"] for n in ("composer", "servo", "sim", "gateway"))
+    assert model["networks"]["gpu"].get("internal") is True
+    for host, _, _ in published(svcs["gateway"]):
+        assert host == "127.0.0.1"
+    assert not any(published(s) for n, s in svcs.items() if n != "gateway")
+
+
+def test_the_remote_segmenter_config_is_client_segmenter_plus_a_short_lease() -> None:
+    def strip(path: Path) -> list[str]:
+        lines = [ln.strip() for ln in path.read_text().splitlines()]
+        return [ln for ln in lines if ln and not ln.startswith("//")]
+
+    base = strip(DEPLOY / "zenoh" / "client-segmenter.json5")
+    remote = strip(DEPLOY / "zenoh" / "client-segmenter-remote.json5")
+    assert [ln for ln in remote if not ln.startswith("tx:")] == base
 
 
 # ========================================================================= the topology, locally
@@ -835,7 +985,7 @@ class Translation:
             if k == "PROMPTSERVO_GATEWAY_PORT" and int(v) in self.ports[name]:
                 env[k] = str(self.ports[name][int(v)])
         entry = df.exec_form("ENTRYPOINT")
-        assert entry == ENTRYPOINT
+        assert entry == ENTRYPOINT  # it runs `python -m services ARGS`, as RUN_CLI does here
         blocked = ",".join(blocked_modules(installed_extra(df)))
         test = health_test(svc)
         script = self.paths(name)[test[1]]
