@@ -29,6 +29,12 @@ def _evaluate(args: argparse.Namespace) -> int:
     return run_evaluate_command(args)
 
 
+def _convert(args: argparse.Namespace) -> int:
+    from services.segmenter.convert import run_convert_command
+
+    return run_convert_command(args)
+
+
 DATA_HELP = (
     "data spec: workspace:seed=S,n=N[,size=224][,split=train|test][,p_negative=0.2], "
     "phrasecut:ROOT[,split=...], umd:ROOT[,split=...]"
@@ -77,6 +83,28 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     _register_train(sub)
     _register_evaluate(sub)
+
+    p = sub.add_parser(
+        "convert",
+        help="convert an official CLIPUNetr release checkpoint into a checkpoint folder",
+        description=(
+            "Read a checkpoint of the authors' CLIPUNetr release (clip., film_1, encoder1-4, "
+            "decoder5-2, side1-5, outconv; see services/segmenter/model/release.py) and write "
+            "our checkpoint folder (config.json + model.safetensors) with the clipunetr config "
+            "whose tensors are exactly the release's, so it loads strictly. Fails, naming the "
+            "keys, on any tensor left over or missing."
+        ),
+    )
+    p.add_argument("checkpoint", help="the release's .pth (or .safetensors) file")
+    p.add_argument("--out", required=True, help="output checkpoint folder")
+    p.add_argument(
+        "--input-size",
+        type=int,
+        default=None,
+        help="native inference size in pixels (default: the CLIP's, 224 for ViT-B/16; the "
+        "release's demo ran at 336)",
+    )
+    p.set_defaults(func=_convert)
 
 
 def _register_train(sub: argparse._SubParsersAction) -> None:

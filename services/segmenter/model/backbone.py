@@ -20,6 +20,7 @@ from torch import nn
 from torch.utils.checkpoint import checkpoint
 
 from services.segmenter.model.config import BackboneConfig
+from services.segmenter.model.weights import load_clip_weights
 
 #: open_clip majors whose ViT internals (``transformer.batch_first``, ``resblocks``, the
 #: attention's state-dict keys) this module and the shipped weights were built against.
@@ -74,7 +75,8 @@ class ClipBackbone(nn.Module):
 
     Frozen by default (``requires_grad=False`` and run without autograd, the paper's setting);
     ``finetune=True`` trains it. Weights come only from a local file (``pretrained=PATH``, any
-    format ``open_clip.load_checkpoint`` reads), never from a download.
+    format :mod:`services.segmenter.model.weights` reads: OpenAI's or open_clip's), never from a
+    download.
     """
 
     def __init__(
@@ -90,13 +92,8 @@ class ClipBackbone(nn.Module):
         if not isinstance(self.clip.visual, VisionTransformer):
             raise ValueError(f"backbone {config.name!r} has no open_clip VisionTransformer")
         if pretrained is not None:
-            path = Path(pretrained)
-            if not path.is_file():
-                raise FileNotFoundError(
-                    f"pretrained weights {path} not found: pass a local file (open_clip "
-                    "checkpoint, .pt/.bin/.safetensors); nothing is downloaded"
-                )
-            open_clip.load_checkpoint(self.clip, str(path), strict=True)
+            # OpenAI's TorchScript release or an open_clip checkpoint; strict, never downloaded.
+            load_clip_weights(self.clip, Path(pretrained), quick_gelu=config.quick_gelu)
         self.finetune = finetune
         self.clip.requires_grad_(finetune)
         self._pos_cache: dict[tuple, torch.Tensor] = {}

@@ -52,12 +52,13 @@ class ResConvBlock(nn.Module):
         return self.act(y + self.skip(x))
 
 
-def upsample_to(x: torch.Tensor, size: Sequence[int]) -> torch.Tensor:
-    """Bilinear resize to ``size`` (a no-op when already there)."""
+def upsample_to(x: torch.Tensor, size: Sequence[int], align_corners: bool = False) -> torch.Tensor:
+    """Bilinear resize to ``size`` (a no-op when already there); ``align_corners=True`` is the
+    official release's upsampling."""
     size = (int(size[0]), int(size[1]))
     if tuple(x.shape[-2:]) == size:
         return x
-    return F.interpolate(x, size=size, mode="bilinear", align_corners=False)
+    return F.interpolate(x, size=size, mode="bilinear", align_corners=align_corners)
 
 
 class UpEncoder(nn.Module):
@@ -67,10 +68,18 @@ class UpEncoder(nn.Module):
     two (ViT-*-14) still produce skips that match the decoder.
     """
 
-    def __init__(self, cin: int, cout: int, steps: int, negative_slope: float = 0.01) -> None:
+    def __init__(
+        self,
+        cin: int,
+        cout: int,
+        steps: int,
+        negative_slope: float = 0.01,
+        align_corners: bool = False,
+    ) -> None:
         super().__init__()
         if steps < 1:
             raise ValueError("UpEncoder needs at least one step")
+        self.align_corners = align_corners
         self.stages = nn.ModuleList(
             ConvNormAct(cin if i == 0 else cout, cout, negative_slope=negative_slope)
             for i in range(steps)
@@ -80,20 +89,28 @@ class UpEncoder(nn.Module):
         n = len(self.stages)
         for i, stage in enumerate(self.stages):
             target = size if i == n - 1 else (x.shape[-2] * 2, x.shape[-1] * 2)
-            x = stage(upsample_to(x, target))
+            x = stage(upsample_to(x, target, self.align_corners))
         return x
 
 
 class UpStage(nn.Module):
     """Decoder stage: upsample to the skip's size, ConvNormAct, concat skip, ResConvBlock."""
 
-    def __init__(self, cin: int, cskip: int, cout: int, negative_slope: float = 0.01) -> None:
+    def __init__(
+        self,
+        cin: int,
+        cskip: int,
+        cout: int,
+        negative_slope: float = 0.01,
+        align_corners: bool = False,
+    ) -> None:
         super().__init__()
+        self.align_corners = align_corners
         self.up_conv = ConvNormAct(cin, cout, negative_slope=negative_slope)
         self.block = ResConvBlock(cout + cskip, cout, negative_slope=negative_slope)
 
     def forward(self, x: torch.Tensor, skip: torch.Tensor) -> torch.Tensor:
-        x = self.up_conv(upsample_to(x, skip.shape[-2:]))
+        x = self.up_conv(upsample_to(x, skip.shape[-2:], self.align_corners))
         return self.block(torch.cat([x, skip], dim=1))
 
 

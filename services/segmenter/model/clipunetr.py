@@ -12,6 +12,13 @@ Shapes for ViT-B/16 at 224 (grid g = 14) with widths [c1, c2, c3, c4]:
   skip's size, 3x3 conv, concatenates the skip, then a residual conv block.
 - sides: a 3x3 conv to one channel on d5..d1, bilinear to H x W; fused by a 1x1 conv.
   Output order: [side5, side4, side3, side2, side1, fused].
+
+Three options reproduce the official release's layout exactly (``release_layout_kwargs``; the
+converter ``promptservo convert`` maps its checkpoints onto them, services/segmenter/model/
+release.py): ``image_block="res"`` (a residual block on the raw image instead of one conv),
+``bottleneck=False`` (the first decoder stage takes the FiLM-ed ViT grid at the ViT width, and
+side 5 reads that grid) and ``align_corners=True`` (every bilinear resize). The defaults are the
+shipped model's.
 """
 
 from __future__ import annotations
@@ -45,6 +52,9 @@ class CLIPUNetrConfig:
     taps: tuple[int, int, int, int] | None = None  # 1-based blocks; None: 1/4, 1/2, 3/4, end
     negative_slope: float = 0.01
     film: str = "last"  # "last": the paper (last tap only); "all": every tap
+    image_block: str = "conv"  # "conv": ConvNormAct on the raw image; "res": ResConvBlock
+    bottleneck: bool = True  # False: no D -> c4 block; the first stage takes the D-wide grid
+    align_corners: bool = False  # of every bilinear resize (True in the official release)
 
     def resolve(self, backbone: BackboneConfig) -> CLIPUNetrConfig:
         taps = self.taps or backbone.default_taps((0.25, 0.5, 0.75, 1.0))
@@ -55,11 +65,18 @@ class CLIPUNetrConfig:
             raise ValueError(f"clipunetr needs 4 taps, got {taps}")
         if self.film not in ("last", "all"):
             raise ValueError(f"clipunetr film must be 'last' or 'all', got {self.film!r}")
+        if self.image_block not in ("conv", "res"):
+            raise ValueError(
+                f"clipunetr image_block must be 'conv' or 'res', got {self.image_block!r}"
+            )
         return CLIPUNetrConfig(
             widths=widths,
             taps=tuple(int(t) for t in taps),
             negative_slope=float(self.negative_slope),
             film=self.film,
+            image_block=self.image_block,
+            bottleneck=bool(self.bottleneck),
+            align_corners=bool(self.align_corners),
         )
 
 
@@ -83,17 +100,24 @@ class CLIPUNetr(SegmentationModel):
         self.film_taps = nn.ModuleList(
             FiLM(e, d, identity=True) for _ in range(3 if cfg.film == "all" else 0)
         )
-        self.enc_image = ConvNormAct(3, c1, negative_slope=a)
+        ac = self.align_corners = cfg.align_corners
+        if cfg.image_block == "res":
+            self.enc_image: nn.Module = ResConvBlock(3, c1, negative_slope=a)
+        else:
+            self.enc_image = ConvNormAct(3, c1, negative_slope=a)
         self.enc_taps = nn.ModuleList(
-            UpEncoder(d, c, max(1, levels - k), negative_slope=a)
+            UpEncoder(d, c, max(1, levels - k), negative_slope=a, align_corners=ac)
             for k, c in ((1, c2), (2, c3), (3, c4))
         )
-        self.bottleneck = ResConvBlock(d, c4, negative_slope=a)
-        self.stages = nn.ModuleList(
-            UpStage(cin, cskip, cout, negative_slope=a)
-            for cin, cskip, cout in ((c4, c4, c4), (c4, c3, c3), (c3, c2, c2), (c2, c1, c1))
+        c5 = c4 if cfg.bottleneck else d  # width of the grid the decoder starts from
+        self.bottleneck: nn.Module = (
+            ResConvBlock(d, c4, negative_slope=a) if cfg.bottleneck else nn.Identity()
         )
-        self.sides = nn.ModuleList(nn.Conv2d(c, 1, 3, padding=1) for c in (c4, c4, c3, c2, c1))
+        self.stages = nn.ModuleList(
+            UpStage(cin, cskip, cout, negative_slope=a, align_corners=ac)
+            for cin, cskip, cout in ((c5, c4, c4), (c4, c3, c3), (c3, c2, c2), (c2, c1, c1))
+        )
+        self.sides = nn.ModuleList(nn.Conv2d(c, 1, 3, padding=1) for c in (c5, c4, c3, c2, c1))
         self.fuse = SideFusion(5)
 
     def decode(
@@ -118,5 +142,8 @@ class CLIPUNetr(SegmentationModel):
         for stage, skip in zip(self.stages, reversed(skips), strict=True):
             x = stage(x, skip)
             features.append(x)
-        sides = [upsample_to(conv(f), (h, w)) for conv, f in zip(self.sides, features, strict=True)]
+        sides = [
+            upsample_to(conv(f), (h, w), self.align_corners)
+            for conv, f in zip(self.sides, features, strict=True)
+        ]
         return [*sides, self.fuse(sides)]
