@@ -3,7 +3,8 @@
 #
 #   1. Docker: deploy/docker-setup.sh makes it usable (idempotent; installs and starts it only
 #      as root) and says which base images to build on (local ones when no registry answers).
-#      Where Docker cannot run, it fails loudly (status 3) and so does this script.
+#      Where Docker cannot run, it fails loudly and so does this script, with status 3 (any
+#      other failure: 1 or 2), so that CI can skip only that case, printing why.
 #   2. Images: every image from deploy/Dockerfile (layer cache kept between runs); the
 #      segmenter with a CPU torch when a CPU wheel lies on local disk (pip's find-links).
 #   3. Stack: deploy/docker-compose.yml (+ the local-router overlay where eclipse/zenoh cannot
@@ -39,6 +40,17 @@ fail() {
     } >&2
     exit 2
 }
+# Docker cannot run here: status 3, so that CI can tell this from a failed test (status 2 or 1)
+# and skip, printing why; anything else that fails is a failure.
+unavailable() {
+    {
+        echo
+        echo "=================================================================="
+        echo "compose-test: DOCKER UNAVAILABLE: $*"
+        echo "=================================================================="
+    } >&2
+    exit 3
+}
 step() {
     say "[$((SECONDS - t_start)) s] $*"
 }
@@ -46,21 +58,21 @@ step() {
 # ---- 1. Docker ------------------------------------------------------------------------------
 if [[ "${PROMPTSERVO_DOCKER_SETUP:-1}" != 0 ]]; then
     base_env="$("$BASH" "$here/docker-setup.sh")" \
-        || fail "Docker is not usable here (deploy/docker-setup.sh said why, above). Without \
+        || unavailable "Docker is not usable here (deploy/docker-setup.sh said why, above). Without \
 Docker, tests/test_compose.py still checks the compose files and runs the same topology as \
 local processes."
     export "PROMPTSERVO_PYTHON_IMAGE=$(printf '%s\n' "$base_env" | sed -n 's/^PYTHON_IMAGE=//p')"
 fi
 command -v docker >/dev/null 2>&1 \
-    || fail "docker is not installed. make compose-test needs Docker with Compose v2; without \
+    || unavailable "docker is not installed. make compose-test needs Docker with Compose v2; without \
 it, tests/test_compose.py checks the compose files and runs the same topology as local processes."
 if ! info="$(docker info 2>&1)"; then
-    fail "the Docker daemon is not reachable ($(printf '%s\n' "$info" | grep -v '^ *$' | tail -n 1)). \
+    unavailable "the Docker daemon is not reachable ($(printf '%s\n' "$info" | grep -v '^ *$' | tail -n 1)). \
 Start Docker (or run where it runs); without it, tests/test_compose.py checks the compose files \
 and runs the same topology as local processes."
 fi
 docker compose version >/dev/null 2>&1 \
-    || fail "Docker Compose v2 (\`docker compose\`) is not available; install the compose plugin."
+    || unavailable "Docker Compose v2 (\`docker compose\`) is not available; install the compose plugin."
 command -v python3 >/dev/null 2>&1 || fail "python3 is needed to drive the task (deploy/drive_task.py)."
 # The classic builder: BuildKit's frontends cannot be pulled without a registry, and there is
 # no buildx plugin here; the Dockerfile needs nothing BuildKit-only.
@@ -134,6 +146,8 @@ cleanup() {
     exit "$rc"
 }
 trap cleanup EXIT
+trap 'exit 143' TERM  # a signal is a failure: the EXIT trap must not report "passed"
+trap 'exit 130' INT
 
 # ---- 2. images ------------------------------------------------------------------------------
 step "building the images (base ${PROMPTSERVO_PYTHON_IMAGE:-python:3.11-slim})"

@@ -785,15 +785,15 @@ def test_compose_test_fails_loudly_where_docker_cannot_run(tmp_path: Path) -> No
     # nothing on PATH: docker-setup.sh can neither find nor install Docker (nor, off root,
     # start it); the failure is a banner, not a line that scrolls past, and the status is not 0
     out = _compose_test(tmp_path)
-    assert out.returncode == 2, out
+    assert out.returncode == 3, out  # 3: Docker cannot run (CI may skip on exactly that)
     assert "DOCKER IS NOT AVAILABLE" in out.stderr and "=====" in out.stderr, out.stderr
-    assert "compose-test: FAILED: Docker is not usable here" in out.stderr
+    assert "compose-test: DOCKER UNAVAILABLE: Docker is not usable here" in out.stderr
     assert "tests/test_compose.py" in out.stderr
 
 
 def test_compose_test_fails_clearly_without_docker(tmp_path: Path) -> None:
     out = _compose_test(tmp_path, PROMPTSERVO_DOCKER_SETUP="0")  # nothing on PATH: no docker
-    assert out.returncode == 2, out
+    assert out.returncode == 3, out
     assert "docker is not installed" in out.stderr and "tests/test_compose.py" in out.stderr
     for tool in ("grep", "tail"):
         (tmp_path / tool).symlink_to(shutil.which(tool) or f"/usr/bin/{tool}")
@@ -804,7 +804,7 @@ def test_compose_test_fails_clearly_without_docker(tmp_path: Path) -> None:
     )
     docker.chmod(0o755)
     out = _compose_test(tmp_path, PROMPTSERVO_DOCKER_SETUP="0")
-    assert out.returncode == 2, out
+    assert out.returncode == 3, out
     assert "the Docker daemon is not reachable (Cannot connect to the Docker daemon" in out.stderr
     makefile = (ROOT / "Makefile").read_text()
     assert re.search(r"^compose-test:\n\tbash deploy/compose-test\.sh$", makefile, re.M)
