@@ -191,7 +191,14 @@ class Faults:
             raise AssertionError(f"{kind}: no mask from another segmenter after the fault")
         recovery = after[0]["t"] - t_fault
         gap = after[0]["t"] - (before[-1] if before else t_fault)
-        late = [m for m in masks if m["t"] > t_fault + 1.0 and m["segmenter"] == owner_id]
+        # Masks in flight may still arrive just after the fault; later ones from the owner would
+        # mean it was not cut off. (A killed container that Docker restarts can rejoin under
+        # the same id later, so only the first seconds count.)
+        late = [
+            m
+            for m in masks
+            if t_fault + 1.0 < m["t"] < t_fault + self.args.max_gap and m["segmenter"] == owner_id
+        ]
         result = {
             "owner": owner,
             "recovery_s": round(recovery, 3),
@@ -266,6 +273,7 @@ class Faults:
             "restart_s": round(restarted, 2),
             "all_live_again_s": round(back, 2),
             "task": task["state"],
+            "task_reason": task.get("reason"),
         }
         self.results["router_restart"] = result
         log(f"router-restart: {json.dumps(result)}")
