@@ -165,15 +165,15 @@ services:
         SERVICE: sim
         EXTRA: sim
     image: promptservo/sim:latest
-    # One simulated arm over the scene seed:5 (a lemon, a marker, a banana); each task's video,
-    # error plot and report go to the sim-runs volume.
+    # One simulated arm over the scene seed:12 (its start view shows a yellow banana); each
+    # task's video, error plot and report go to the sim-runs volume.
     command:
       - sim
       - serve
       - --robots
       - "1"
       - --scene
-      - seed:5
+      - seed:12
       - --camera-encoding
       - png
       - --out

@@ -607,7 +607,7 @@ def test_the_gateway_keys_come_from_a_secret_and_its_tasks_live_on_a_volume() ->
 
 
 def test_the_sim_writes_its_runs_to_a_volume_and_runs_the_scene_of_the_drive_prompt() -> None:
-    from services.sim.robot import resolve_target
+    from services.sim.robot import SimRobot
     from services.sim.scenes import load_grasp_scene
 
     sim = service("sim")
@@ -616,7 +616,8 @@ def test_the_sim_writes_its_runs_to_a_volume_and_runs_the_scene_of_the_drive_pro
     assert any(PurePosixPath(args.out).is_relative_to(t) for t in mounts), (args.out, mounts)
     assert set(mounts.values()) <= set(compose()["volumes"])
     prompt = load_script("drive_task").build_parser().parse_args([]).prompt
-    target, why = resolve_target(load_grasp_scene(args.scene).scene, prompt)
+    res = SimRobot("robot-0", load_grasp_scene(args.scene), video=False).resolve(prompt)
+    target, why = res.object_id, res.reason
     assert target is not None, (
         f"drive_task's prompt {prompt!r} fits no object of {args.scene}: {why}"
     )
@@ -1100,7 +1101,7 @@ def test_the_compose_topology_runs_as_local_processes_and_drives_a_task(topology
         assert time.monotonic() < deadline, f"no sim report at {report}\n{tail()}"
         time.sleep(0.1)
     rep = json.loads(report.read_text())
-    assert rep["success"] and rep["target"]["kind"] == "banana", rep
+    assert rep["success"] and rep["correct"] is True and rep["grasped"].startswith("banana"), rep
     # the gateway kept the task in its SQLite file on the volume
     db = Path(locals_["gateway"].env["PROMPTSERVO_DB"])
     assert db.is_file() and db.is_relative_to(tr.tmp / "volumes")
