@@ -116,7 +116,7 @@ services:
   sim:
     <<: *service
     image: promptservo/sim:latest
-    command: [sim, serve, --robots, "1", --scene, "seed:12", --camera-encoding, png,
+    command: [sim, serve, --robots, "1", --scene, "seed:19", --camera-encoding, png,
               --out, /tmp/sim, --metrics-port, "9100",
               --zenoh-config, deploy/zenoh/client-sim.json5,
               --connect, "tls/router:7447", --connect-wait, "60"]

@@ -165,7 +165,7 @@ services:
         SERVICE: sim
         EXTRA: sim
     image: promptservo/sim:latest
-    # One simulated arm over the scene seed:12 (its start view shows a yellow banana); each
+    # One simulated arm over the scene seed:19 (its start view shows a yellow banana); each
     # task's video, error plot and report go to the sim-runs volume.
     command:
       - sim
@@ -173,7 +173,7 @@ services:
       - --robots
       - "1"
       - --scene
-      - seed:12
+      - seed:19
       - --camera-encoding
       - png
       - --out

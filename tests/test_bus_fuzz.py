@@ -31,7 +31,7 @@ from services.bus.messages import Constraints, JointCommand, JointState, TaskSta
 from services.bus.runtime import LivelinessWatcher, publish
 from services.bus.session import BusSettings, open_session
 from services.cli import build_parser
-from services.launcher.demo import find_scene
+from services.launcher.demo import DEMO_SCENE
 
 pytestmark = [pytest.mark.timeout(240), pytest.mark.slow]
 
@@ -77,7 +77,7 @@ class Up:
         self.port, self.gport = free_port(), free_port()
         argv = [sys.executable, "-m", "services", "up", "--port", str(self.port)]
         argv += ["--gateway-port", str(self.gport), "--out", str(out), "--oracle", "--no-auth"]
-        argv += ["--scene", find_scene(), "--gateway-db", str(out / "gateway.sqlite3")]
+        argv += ["--scene", DEMO_SCENE, "--gateway-db", str(out / "gateway.sqlite3")]
         argv += ["--startup-timeout", "90", *up_flags()]
         self.proc = subprocess.Popen(
             argv,

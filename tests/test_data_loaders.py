@@ -457,7 +457,8 @@ def test_torch_wrapper_shapes_dtypes_and_normalisation() -> None:
         _half_samples(), size=32, mean=MEAN, std=STD, tokenizer=_char_tokenizer
     )
     batch = collate([ds[i] for i in range(len(ds))])
-    images, tokens, masks, kinds = batch
+    images, tokens, masks, kinds, per_view = batch
+    assert per_view == 1  # one prompt per image
     assert images.shape == (3, 3, 32, 32) and images.dtype == torch.float32
     assert tokens.shape == (3, 32) and tokens.dtype == torch.int64
     assert masks.shape == (3, 1, 32, 32) and masks.dtype == torch.float32

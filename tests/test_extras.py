@@ -29,6 +29,7 @@ DISTRIBUTION = {
     "open_clip": "open_clip_torch",
     "yaml": "PyYAML",
     "imageio_ffmpeg": "imageio-ffmpeg",
+    "fastapi_offline": "fastapi-offline",
     # fastapi brings these and pins their versions itself
     "starlette": "fastapi",
     "pydantic": "fastapi",

@@ -237,3 +237,10 @@ def test_up_keeps_its_api_key_across_starts(tmp_path: Path) -> None:
     path.write_text("# nothing here\n")
     path.chmod(0o600)
     assert ensure_key(path)[1] is False
+
+
+def test_the_demo_scene_shows_its_banana_from_the_start() -> None:
+    from services.launcher.demo import DEMO_SCENE, shows
+
+    assert shows(DEMO_SCENE, "banana", "yellow")
+    assert not shows(DEMO_SCENE, "banana", "green")

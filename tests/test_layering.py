@@ -17,7 +17,9 @@ ALLOWED: dict[str, set[str]] = {
     "world": set(),
     "composer": {"bus"},
     "servo": {"bus"},
-    "segmenter": {"bus", "world"},
+    # the segmenter's data renders the world; `promptservo segment --overlay` draws with the
+    # composer's overlay (what the composer would see of the mask)
+    "segmenter": {"bus", "world", "composer"},
     "gateway": {"bus", "composer"},
     "sim": {"bus", "world", "composer", "servo", "segmenter"},
     "launcher": {"bus", "world", "composer", "servo", "segmenter", "gateway", "sim"},

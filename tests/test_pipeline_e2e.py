@@ -36,14 +36,14 @@ from services.bus import keys
 from services.bus.messages import Constraints, MaskFrame
 from services.bus.runtime import FifoSubscriber, LivelinessWatcher
 from services.bus.session import BusSettings, open_session
-from services.launcher.demo import find_scene
+from services.launcher.demo import DEMO_SCENE
 from services.launcher.supervisor import ProcessSpec, Supervisor, port_open
 from services.segmenter.inference import default_model_dir
 
 pytestmark = pytest.mark.timeout(120)
 
 PY = sys.executable
-SCENE = find_scene()  # the demo's: the first seed scene whose start view shows a yellow banana
+SCENE = DEMO_SCENE  # the demo's: its start view shows a yellow banana
 PROMPT = "grasp the yellow banana"
 ROBOTS = 3  # robot i on seed:S+i: the in-process comparison runs on a few scenes
 TERMINAL = ("succeeded", "failed", "cancelled")

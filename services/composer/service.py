@@ -94,6 +94,13 @@ class ComposerMetrics:
         )
 
 
+def log_notes(state: ComposerCore) -> None:
+    """Write what the core decided (constraints dropped, unknown names, unseen tasks)."""
+    for note in state.drain_notes():
+        log.info("%s task %s: %s", note.robot, note.task_id, note.text,
+                 extra=log_ids(note.robot, note.task_id))  # fmt: skip
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--instance", default=None, help="instance id (default: composer-HOST-PID)")
     parser.add_argument(
@@ -145,6 +152,7 @@ def run(args: argparse.Namespace, stop: ShutdownFlag | threading.Event) -> int:
             while (spec := tasks.try_recv()) is not None:
                 with failures.guard("task", f"task {spec.task_id} of {spec.robot}"):
                     state.on_task(spec)
+            log_notes(state)
             mask = masks.recv(timeout=0.05)
             if mask is None:
                 continue
@@ -171,9 +179,7 @@ def run(args: argparse.Namespace, stop: ShutdownFlag | threading.Event) -> int:
                                   extra=log_ids(robot, m.task_id))  # fmt: skip
                     continue
                 metrics.seconds.observe(time.perf_counter() - t0)
-                for note in state.drain_notes():
-                    log.info("%s task %s: %s", note.robot, note.task_id, note.text,
-                             extra=log_ids(note.robot, note.task_id))  # fmt: skip
+                log_notes(state)
                 pub = publishers.get(robot)
                 if pub is None:
                     pub = publishers[robot] = declare_publisher(session, robot, "constraints")
