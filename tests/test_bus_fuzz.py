@@ -128,19 +128,25 @@ def hostile_messages() -> list[Any]:
     ]
 
 
+def join(up: Up) -> tuple[Any, list[LivelinessWatcher]]:
+    """Wait for `up`, then a bus session beside it and a watcher per service, all live."""
+    if not up.live.wait(120):
+        pytest.fail(f"`up` did not come up\n{up.tail()}")
+    session = open_session(
+        BusSettings(mode="client", connect=(f"tcp/127.0.0.1:{up.port}",), multicast=False)
+    )
+    watchers = [LivelinessWatcher(session, s) for s in SERVICES]
+    for w, inst in zip(watchers, SERVICES.values(), strict=True):
+        assert w.wait_for(lambda live, i=inst: i in live, 20), f"{inst} not live\n{up.tail()}"
+    return session, watchers
+
+
 def test_garbage_on_every_key_leaves_the_stack_working(tmp_path: Path) -> None:
     up = Up(tmp_path)
     session = None
     watchers: list[LivelinessWatcher] = []
     try:
-        if not up.live.wait(120):
-            pytest.fail(f"`up` did not come up\n{up.tail()}")
-        session = open_session(
-            BusSettings(mode="client", connect=(f"tcp/127.0.0.1:{up.port}",), multicast=False)
-        )
-        watchers = [LivelinessWatcher(session, s) for s in SERVICES]
-        for w, inst in zip(watchers, SERVICES.values(), strict=True):
-            assert w.wait_for(lambda live, i=inst: i in live, 20), f"{inst} not live\n{up.tail()}"
+        session, watchers = join(up)
         time.sleep(0.5)
 
         t0 = time.monotonic()

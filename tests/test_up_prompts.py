@@ -9,10 +9,9 @@ import time
 from pathlib import Path
 
 import pytest
-from test_bus_fuzz import SERVICES, Up, http
+from test_bus_fuzz import SERVICES, Up, http, join
 
 from services.bus.runtime import LivelinessWatcher
-from services.bus.session import BusSettings, open_session
 
 pytestmark = [pytest.mark.timeout(420), pytest.mark.slow]
 
@@ -45,14 +44,7 @@ def test_prompts_about_nothing_end_clearly_and_nothing_dies(tmp_path: Path) -> N
     session = None
     watchers: list[LivelinessWatcher] = []
     try:
-        if not up.live.wait(120):
-            pytest.fail(f"`up` did not come up\n{up.tail()}")
-        session = open_session(
-            BusSettings(mode="client", connect=(f"tcp/127.0.0.1:{up.port}",), multicast=False)
-        )
-        watchers = [LivelinessWatcher(session, s) for s in SERVICES]
-        for w, inst in zip(watchers, SERVICES.values(), strict=True):
-            assert w.wait_for(lambda live, i=inst: i in live, 20), f"{inst} not live\n{up.tail()}"
+        session, watchers = join(up)
         base = f"http://127.0.0.1:{up.gport}"
         deadline = time.monotonic() + 30
         while not any(r["connected"] for r in http("GET", f"{base}/v1/robots")[1] or []):
