@@ -43,11 +43,16 @@ from services.bus.messages import (
     decode,
     encode,
 )
+from services.launcher.demo import DEMO_SCENE
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(420)]
 
 TERMINAL = ("succeeded", "failed", "cancelled")
 CHILDREN = ("router", "segmenter-0", "segmenter-1", "composer", "servo", "sim", "gateway")
+
+
+PROMPTS = {"robot-0": "the banana", "robot-1": "the lemon"}
+"""What each robot's start view shows: the demo scene seed:19 (a banana) and seed:20 (a lemon)."""
 
 
 def _free_port() -> int:
@@ -104,9 +109,11 @@ class Up:
 
         assert until(ok, timeout), f"the stack did not come back:\n{self.tail()}"
 
-    def post(self, robot: str, prompt: str = "the banana") -> str:
-        """Start a task; while the sim closes another robot's recording (seconds on a loaded
-        machine) its robots can look disconnected: try again for a while."""
+    def post(self, robot: str, prompt: str | None = None) -> str:
+        """Start a task (by default for what the robot's start view shows: robot-0 is on the
+        demo scene, robot-1 on the next); while the sim closes another robot's recording
+        (seconds on a loaded machine) its robots can look disconnected: try again for a while."""
+        prompt = prompt or PROMPTS[robot]
         deadline = time.monotonic() + 30
         while True:
             r = self.http("POST", "/v1/tasks", json={"robot": robot, "prompt": prompt})
@@ -187,7 +194,8 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Up]:
     port, gport = _free_port(), _free_port()
     cmd = [sys.executable, "-m", "services", "up", "--oracle", "--segmenters", "2",
            "--robots", "2", "--port", str(port), "--gateway-port", str(gport),
-           "--out", str(out), "--startup-timeout", "120", "--rate-limit", "0"]  # fmt: skip
+           "--out", str(out), "--startup-timeout", "120", "--rate-limit", "0",
+           "--scene", DEMO_SCENE]  # fmt: skip
     proc = subprocess.Popen(
         cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True
     )
