@@ -367,3 +367,28 @@ def test_the_hold_threshold_follows_a_slow_pipeline_within_bounds() -> None:
     # no fresh constraints for 0.3 s at a 0.4 s pipeline: not held yet; at 0.55 s: held
     assert not any(cmd.hold for cmd in runner.tick(t + int(0.3 * NS)).commands)
     assert any(cmd.hold for cmd in runner.tick(t + int(0.55 * NS)).commands)
+
+
+def test_a_restarted_servo_ends_the_task_it_lost_instead_of_ignoring_it() -> None:
+    """Constraints keep coming for a task started by a servo that died: the restarted one
+    (no state) fails it with a reason, once, so the gateway and the sim learn of its end."""
+    import itertools
+
+    import numpy as np
+
+    from services.bus.messages import Constraints
+    from services.servo.runner import ORPHAN_FRAMES, TaskRunner
+
+    ids = itertools.count(1)
+    runner = TaskRunner("r1", ids.__next__)
+
+    def cons(i: int, task: str) -> Constraints:
+        return Constraints(robot="r1", frame_id=i, source_frame_id=i, found=True,
+                           error=np.ones(3), task_id=task)  # fmt: skip
+
+    outs = [runner.on_constraints(cons(i, "lost-task"), 10 + i) for i in range(ORPHAN_FRAMES + 5)]
+    statuses = [s for o in outs for s in o.statuses]
+    assert len(statuses) == 1 and statuses[0].state == "failed"
+    assert statuses[0].task_id == "lost-task" and "restarted" in statuses[0].reason
+    assert not any(o.commands for o in outs)  # nothing moves the arm for a task it lost
+    assert runner.status("lost-task") is not None and runner.active is None

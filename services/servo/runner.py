@@ -58,6 +58,8 @@ __all__ = [
 ]
 
 NS: Final = 1_000_000_000
+ORPHAN_FRAMES: Final = 10
+"""Constraint messages of a task this servo never started before it ends that task."""
 
 
 class Stepper(Protocol):
@@ -210,6 +212,7 @@ class TaskRunner:
         self._grasp_step: int | None = None
         self._grasp_sent_ns = 0
         self._held: str | None = None
+        self._orphans: dict[str, int] = {}
 
     # ------------------------------------------------------------------ queries
 
@@ -287,6 +290,8 @@ class TaskRunner:
     def on_constraints(self, c: Constraints, now_ns: int) -> Outputs:
         """Constraints of a frame: one controller step when they belong to the last command."""
         task = self._active
+        if task is None and c.task_id is not None and c.task_id not in self._tasks:
+            return self._orphan(c, now_ns)
         if task is None or task.state not in ("queued", "probing", "servoing"):
             return Outputs()
         if c.task_id is not None and c.task_id != task.spec.task_id:
@@ -399,6 +404,25 @@ class TaskRunner:
         return max(cfg.stale_hold_s, min(cfg.stale_hold_max_s, cfg.hold_factor * median))
 
     # ------------------------------------------------------------------ internals
+
+    def _orphan(self, c: Constraints, now_ns: int) -> Outputs:
+        """Constraints keep coming for a task this servo never started: it was started by a
+        servo that died (this one, restarted, has lost its state). After
+        ``ORPHAN_FRAMES`` of them the task is ended as failed, so the gateway and the sim learn
+        of its end instead of waiting on it."""
+        assert c.task_id is not None
+        seen = self._orphans.get(c.task_id, 0) + 1
+        self._orphans[c.task_id] = seen
+        while len(self._orphans) > 64:
+            self._orphans.pop(next(iter(self._orphans)))
+        if seen < ORPHAN_FRAMES:
+            return Outputs()
+        spec = TaskSpec(robot=self.robot, frame_id=self._counter(), task_id=c.task_id,
+                        prompt="(started before this servo)", created_ns=now_ns)  # fmt: skip
+        task = self._remember_task(_Task(spec, accepted_ns=now_ns))
+        self._end(task, "failed", "the servo restarted while this task ran and lost its "
+                  "state (controller, Jacobian); start the task again", now_ns)  # fmt: skip
+        return Outputs(statuses=[self._status(task)])
 
     def _remember_task(self, task: _Task) -> _Task:
         self._tasks[task.spec.task_id] = task

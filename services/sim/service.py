@@ -406,9 +406,10 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
                         "success" if report["success"] else str(report.get("failure") or "unknown")
                     ).inc()
                     verdict = "success" if report["success"] else f"failed ({report['failure']})"
-                    verdict += {True: ", correct object", False: ", wrong object"}.get(
-                        report["correct"], ", referent unknown"
-                    )
+                    verdict += {
+                        True: ", the object the prompt meant",
+                        False: ", not the object the prompt meant",
+                    }.get(report["correct"], ", referent unknown")
                     where = ", ".join(f"{k} {v}" for k, v in report["files"].items())
                     log.info("%s task %s: %s: %s; %s", st.robot, st.task_id, verdict,
                              report["reason"], where or "no files",
