@@ -315,7 +315,11 @@ def test_killing_a_service_mid_task_keeps_the_stack_up(stack: Up, victim: str) -
         assert task["state"] == "succeeded", task  # the other segmenter took robot-0 over
         assert failover is not None and failover <= 6.0
     elif victim == "servo":
-        assert task["state"] == "failed" and "no live servo" in task["reason"], task
+        # the gateway saw the token gone for 1 s, or the restarted servo (faster than that)
+        # ended the task it had lost: either way a failure with its reason
+        why = task["reason"]
+        assert task["state"] == "failed", task
+        assert "no live servo" in why or "servo restarted" in why, task
     else:
         assert task["state"] == "failed" and f"no live {victim}" in task["reason"], task
     if victim in ("composer", "sim"):  # constraints stop for good: the watchdog must hold
