@@ -321,7 +321,13 @@ def test_killing_a_service_mid_task_keeps_the_stack_up(stack: Up, victim: str) -
         assert task["state"] == "failed", task
         assert "no live servo" in why or "servo restarted" in why, task
     else:
-        assert task["state"] == "failed" and f"no live {victim}" in task["reason"], task
+        # the victim's token gone for 1 s fails the task with that reason; on a quiet machine
+        # `up` restarts the victim within that second and the task resumes and succeeds
+        assert task["state"] in ("failed", "succeeded"), task
+        if task["state"] == "failed":
+            assert f"no live {victim}" in task["reason"], task
+        else:
+            assert task["grasped"] and task["grasped"] == task["referent"], task
     if victim in ("composer", "sim"):  # constraints stop for good: the watchdog must hold
         assert hold is not None and hold <= 1.0, hold
     elif victim == "segmenter":  # masks resume; a hold only if the gap outlasted the threshold
