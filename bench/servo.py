@@ -1,7 +1,7 @@
 """Broyden UIBVS against the analytic-Jacobian reference on the same grasp scenes.
 
     python bench/servo.py [--n 100] [--seed0 0] [--segmenter oracle] [--constraints p2p,par]
-                          [--max-steps 150] [--noise 0] [--json FILE]
+                          [--max-steps 150] [--noise 0] [--json FILE] [--probe-return]
 
 Each case (scene ``seed:S``, its seeded referent, the scene's own start pose) is run
 once with each controller, side by side, with the oracle segmenter by default so that only the
@@ -37,16 +37,28 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-steps", type=int, default=150)
     ap.add_argument("--noise", type=float, default=0.0)
     ap.add_argument("--json", metavar="FILE", help="also write every run's numbers here")
+    ap.add_argument(
+        "--probe-return",
+        action="store_true",
+        help="also run Broyden with the reference out-and-back probing (broyden-return)",
+    )
     args = ap.parse_args(argv)
 
     segment = load_segment_fn(args.segmenter)
     task = TaskConfig(constraints=tuple(args.constraints.split(",")))
-    configs = {
-        name: LoopConfig(
-            task=task, controller=name, max_steps=args.max_steps, noise_sigma=args.noise
+
+    def loop(controller: str, probe_return: bool = False) -> LoopConfig:
+        return LoopConfig(
+            task=task,
+            controller=controller,  # type: ignore[arg-type]
+            max_steps=args.max_steps,
+            noise_sigma=args.noise,
+            probe_return=probe_return,
         )
-        for name in ("broyden", "analytic")
-    }
+
+    configs = {"broyden": loop("broyden"), "analytic": loop("analytic")}
+    if args.probe_return:
+        configs["broyden-return"] = loop("broyden", probe_return=True)
     rows: list[dict] = []
     wall = dict.fromkeys(configs, 0.0)
     steps = dict.fromkeys(configs, 0)
@@ -55,9 +67,7 @@ def main(argv: list[str] | None = None) -> int:
         row: dict = {"seed": case.seed, "target": case.target_kind}
         for name, cfg in configs.items():
             t0 = time.perf_counter()
-            run = run_grasp(
-                case.scene, segment, cfg, prompt=case.prompt(), target=case.target_id
-            )
+            run = run_grasp(case.scene, segment, cfg, prompt=case.prompt(), target=case.target_id)
             wall[name] += time.perf_counter() - t0
             steps[name] += run.steps
             row[name] = {
@@ -77,18 +87,20 @@ def main(argv: list[str] | None = None) -> int:
         conv = [r[name]["converged_at"] for r in rows if r[name]["converged_at"] is not None]
         med = statistics.median(conv) if conv else float("nan")
         print(
-            f"{name:9s} success {ok}/{args.n} ({100 * ok / args.n:.1f}%), converged {len(conv)}, "
+            f"{name:14s} success {ok}/{args.n} ({100 * ok / args.n:.1f}%), converged {len(conv)}, "
             f"median steps to convergence {med:g}, failures {dict(fails) or 'none'}, "
             f"{steps[name] / wall[name]:.1f} steps/s, {100 * wall[name] / args.n:.1f} s per "
             "100 scenes"
         )
-    both = [r for r in rows if r["broyden"]["converged_at"] and r["analytic"]["converged_at"]]
-    if both:
-        mb = statistics.median(r["broyden"]["converged_at"] for r in both)
+    for name in (n for n in configs if n != "analytic"):
+        both = [r for r in rows if r[name]["converged_at"] and r["analytic"]["converged_at"]]
+        if not both:
+            continue
+        mb = statistics.median(r[name]["converged_at"] for r in both)
         ma = statistics.median(r["analytic"]["converged_at"] for r in both)
-        ratios = [r["broyden"]["converged_at"] / r["analytic"]["converged_at"] for r in both]
+        ratios = [r[name]["converged_at"] / r["analytic"]["converged_at"] for r in both]
         print(
-            f"paired over {len(both)} scenes both converged on: median steps broyden {mb:g}, "
+            f"paired over {len(both)} scenes both converged on: median steps {name} {mb:g}, "
             f"analytic {ma:g}, ratio of medians {mb / ma:.2f} (median per-scene ratio "
             f"{statistics.median(ratios):.2f}, worst {max(ratios):.2f})"
         )

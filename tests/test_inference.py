@@ -113,6 +113,25 @@ def test_segmenter_accepts_gray_rgba_and_rejects_wrong_input() -> None:
         seg.predict([rgb(8, 8), rgb(8, 8)], ["x"])
 
 
+def test_the_default_cpu_backend_is_onnx_runtime_and_matches_torch(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, checkpoint: Path
+) -> None:
+    """The segmenter extra brings onnxruntime and onnx (torch's exporter needs it): on a CPU
+    ``Segmenter.load`` must pick ONNX Runtime, not fall back to torch with a warning, and agree
+    with torch."""
+    monkeypatch.setenv("PROMPTSERVO_CACHE", str(tmp_path))
+    auto = Segmenter.load(checkpoint)
+    assert auto.backend == "onnx"
+    ref = Segmenter.load(checkpoint, backend="torch")
+    imgs, prompts = [rgb(64, 64), rgb(50, 70, 1), rgb(40, 30, 2)], ["a cup", "the banana", "x"]
+    for a, b in zip(auto.predict(imgs, prompts), ref.predict(imgs, prompts), strict=True):
+        assert a.shape == b.shape
+        assert float(np.abs(a - b).max()) <= 1e-3
+    assert len(list((tmp_path / "onnx").glob("*.onnx"))) == 1  # exported once, cached
+    again = Segmenter.load(checkpoint)  # reads the cached graph
+    np.testing.assert_allclose(again.predict(imgs, prompts)[0], auto.predict(imgs, prompts)[0])
+
+
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 def test_segmenter_on_cuda_matches_cpu(checkpoint: Path) -> None:
     imgs = [rgb(50, 70), rgb(64, 64, 3)]

@@ -21,6 +21,7 @@ from services.servo import (
     condition_number,
     dls_solve,
     jacobian_from_probes,
+    step_lambda,
 )
 
 Plant = Callable[[np.ndarray], np.ndarray | None]
@@ -106,6 +107,42 @@ def test_broyden_update_rejects_bad_shapes_and_lambda() -> None:
         broyden_update(np.zeros((2, 2)), np.ones(2), np.ones(2), lam=0.0)
 
 
+def test_step_lambda_grows_with_the_motion_from_the_papers_to_the_full_step() -> None:
+    assert step_lambda(0.0, 0.05, 1.0, 0.05) == pytest.approx(0.05)
+    assert step_lambda(0.025, 0.05, 1.0, 0.05) == pytest.approx(0.525)
+    assert step_lambda(0.05, 0.05, 1.0, 0.05) == pytest.approx(1.0)
+    assert step_lambda(3.0, 0.05, 1.0, 0.05) == pytest.approx(1.0)
+    assert step_lambda(3.0, 0.05, 0.05, 0.05) == pytest.approx(0.05)  # the paper's fixed step
+    with pytest.raises(ValueError, match="lam_max"):
+        step_lambda(0.1, 0.5, 0.2, 0.05)
+    with pytest.raises(ValueError, match="full_step"):
+        step_lambda(0.1, 0.05, 1.0, 0.0)
+    with pytest.raises(ValueError, match="broyden_lambda_max"):
+        ControllerConfig(broyden_lambda=0.5, broyden_lambda_max=0.2)
+
+
+@pytest.mark.parametrize("lam_max", [0.05, 1.0])
+def test_each_servo_step_updates_j_with_the_step_lambda_of_its_motion(lam_max: float) -> None:
+    """A linear plant whose J was probed wrong by a known amount: the first servo step's
+    update is exactly broyden_update with step_lambda(|dq|) (0.05 with the paper's setting)."""
+    A = well_conditioned(7)
+    cfg = ControllerConfig(broyden_lambda_max=lam_max, jump_threshold=None)
+    wrong = A + np.array([[5.0, 0.0, 0.0], [0.0, -3.0, 0.0], [0.0, 0.0, 2.0]])
+    ctrl = UIBVSController(cfg, initial_jacobian=wrong)
+    q0 = np.zeros(3)
+    plant = lambda q: A @ (q - 0.4)  # noqa: E731
+    first = ctrl.step(plant(q0), q0)
+    q1 = first.q_cmd
+    second = ctrl.step(plant(q1), q1)
+    assert second.diagnostics.updated
+    dq = q1 - q0
+    lam = step_lambda(float(np.linalg.norm(dq)), 0.05, lam_max, cfg.broyden_full_step)
+    assert lam == pytest.approx(0.05 if lam_max == 0.05 else 1.0)  # |dq| is a full step here
+    np.testing.assert_allclose(
+        ctrl.jacobian, broyden_update(wrong, dq, plant(q1) - plant(q0), lam), atol=1e-9
+    )
+
+
 @settings(max_examples=25, deadline=None)
 @given(seed=st.integers(0, 10_000), m=st.integers(1, 4), n=st.integers(1, 4))
 def test_repeated_broyden_updates_recover_a_linear_map(seed: int, m: int, n: int) -> None:
@@ -158,22 +195,44 @@ def test_adaptive_gain_follows_visp() -> None:
 # --------------------------------------------------------------------------- convergence
 
 
-def test_linear_plant_probes_then_servos_then_converges() -> None:
+@pytest.mark.parametrize("probe_return", [False, True])
+def test_linear_plant_probes_then_servos_then_converges(probe_return: bool) -> None:
     A = well_conditioned(0)
     q_star = np.array([0.3, -0.2, 0.5])
-    ctrl = UIBVSController()
+    ctrl = UIBVSController(ControllerConfig(probe_return=probe_return))
     hist = run(ctrl, lambda q: A @ (q - q_star), np.zeros(3))
     states = [c.state for c in hist]
-    assert states[:6] == [S.PROBING] * 6  # 3 joints x (out, back)
+    n_probe = 6 if probe_return else 3  # 3 joints x (out, back), or a staircase of 3
+    assert states[:n_probe] == [S.PROBING] * n_probe
     assert states[-1] is S.CONVERGED
-    assert set(states[6:-1]) == {S.SERVOING}
+    assert set(states[n_probe:-1]) == {S.SERVOING}
     # probing a linear plant gives the exact Jacobian
     assert ctrl.jacobian is not None
     np.testing.assert_allclose(ctrl.jacobian, A, rtol=0.05)
-    # default probe is 5 degrees, joint by joint, and moves back
-    np.testing.assert_allclose(hist[0].q_cmd, [math.radians(5), 0, 0])
-    np.testing.assert_allclose(hist[1].q_cmd, [0, 0, 0])
+    # the probe is 5 degrees, joint by joint; it moves back, or the next one starts from it
+    d = math.radians(5)
+    np.testing.assert_allclose(hist[0].q_cmd, [d, 0, 0])
+    if probe_return:
+        np.testing.assert_allclose(hist[1].q_cmd, [0, 0, 0])
+    else:
+        np.testing.assert_allclose(hist[1].q_cmd, [d, d, 0])
+        np.testing.assert_allclose(hist[2].q_cmd, [d, d, d])
     assert np.linalg.norm(A @ (hist[-1].q_cmd - q_star)) <= ctrl.config.tolerance
+
+
+def test_staircase_probing_is_exact_when_joints_lag_and_couple() -> None:
+    """Each secant is measured between consecutive frames, so a joint that overshoots or
+    drags another along still gives the exact J of a linear plant (the full D is solved)."""
+    A = well_conditioned(3)
+    ctrl = UIBVSController()
+    q = np.zeros(3)
+    drag = np.array([[1.1, 0.0, 0.0], [0.2, 0.9, 0.0], [0.0, -0.1, 1.0]])
+    cmd = ctrl.step(A @ q, q)
+    for _ in range(3):
+        q = q + drag @ (cmd.q_cmd - q)  # the plant reaches a coupled, imperfect pose
+        cmd = ctrl.step(A @ q, q)
+    assert cmd.state is S.SERVOING
+    np.testing.assert_allclose(ctrl.jacobian, A, atol=1e-9)
 
 
 def test_nonlinear_plant_converges_and_analytic_is_not_slower() -> None:
@@ -202,10 +261,14 @@ def test_converges_on_random_linear_plants(seed: int, m: int) -> None:
     rng = np.random.default_rng(seed)
     A = well_conditioned(seed, m=m, n=3)
     q_star = rng.uniform(-0.6, 0.6, 3)
-    hist = run(UIBVSController(), lambda q: A @ (q - q_star), np.zeros(3))
+    ctrl = UIBVSController()
+    hist = run(ctrl, lambda q: A @ (q - q_star), np.zeros(3))
     assert hist[-1].state is S.CONVERGED, hist[-1].reason
+    np.testing.assert_allclose(ctrl.jacobian, A, atol=1e-6)  # linear: probing is exact
     ref = run(AnalyticController(lambda q: A), lambda q: A @ (q - q_star), np.zeros(3))
-    assert len(ref) <= len(hist)
+    # the staircase probes move the arm (towards the goal or away), so Broyden may even
+    # finish first; it never costs more than its 3 probes and two halvings of the error
+    assert len(hist) <= len(ref) + 3 + 2
 
 
 # --------------------------------------------------------------------------- guards
@@ -263,9 +326,9 @@ def test_a_target_lost_while_servoing_is_sought_where_it_was_seen_then_reprobed(
     assert "stepping back" in ctrl.reason
 
 
-def test_missing_frame_during_probing_holds_the_probe() -> None:
+def test_missing_frame_during_out_and_back_probing_holds_the_probe() -> None:
     A = well_conditioned(6)
-    ctrl = UIBVSController()
+    ctrl = UIBVSController(ControllerConfig(probe_return=True))
     q = np.zeros(3)
     first = ctrl.step(A @ (q - 0.2), q)
     held = ctrl.step(None, q)
@@ -273,6 +336,24 @@ def test_missing_frame_during_probing_holds_the_probe() -> None:
     assert held.state is S.PROBING
     hist = run(ctrl, lambda q: A @ (q - 0.2), first.q_cmd)
     assert hist[-1].state is S.CONVERGED  # the probe still completes
+
+
+def test_a_staircase_probe_that_loses_the_target_is_tried_the_other_way_once() -> None:
+    A = well_conditioned(6)
+    ctrl = UIBVSController()
+    q = np.zeros(3)
+    d = math.radians(5)
+    first = ctrl.step(A @ (q - 0.2), q)
+    np.testing.assert_allclose(first.q_cmd, [d, 0, 0])
+    other = ctrl.step(None, first.q_cmd)  # the probe took the target out of view
+    assert other.state is S.PROBING and "instead" in other.reason
+    np.testing.assert_allclose(other.q_cmd, [-d, 0, 0])
+    again = ctrl.step(None, other.q_cmd)  # lost that way too: hold it, no third try
+    np.testing.assert_allclose(again.q_cmd, other.q_cmd)
+    hist = run(ctrl, lambda q: A @ (q - 0.2), other.q_cmd)
+    assert hist[-1].state is S.CONVERGED, hist[-1].reason
+    # the secant of joint 1 spans the base (last seen) to the reversed probe: J is exact
+    np.testing.assert_allclose(ctrl.jacobian, A, atol=1e-9)
 
 
 def test_error_jump_is_target_lost() -> None:
@@ -372,7 +453,7 @@ def test_divergence_reprobes_then_fails() -> None:
 
         def plant(q: np.ndarray) -> np.ndarray:
             calls["n"] += 1
-            sign = 1.0 if calls["n"] <= 6 else -1.0
+            sign = 1.0 if calls["n"] <= 3 else -1.0  # flips once the 3 probes are done
             return sign * (A @ (q - 0.3))
 
         return plant

@@ -76,6 +76,7 @@ def prompt_problem(raw: str) -> str | None:
         )
     return None
 
+
 DEFAULT_REQUIRED_SERVICES: Final[tuple[str, ...]] = ("segmenter", "composer", "servo")
 """A task needs all three: masks, then constraint errors, then joint commands."""
 

@@ -31,12 +31,14 @@ from services.segmenter.model.base import SegmentationModel
 log = logging.getLogger(__name__)
 
 CACHE_ENV = "PROMPTSERVO_CACHE"
-_EXPORT_FORMAT = 1  # bump when the exported graph changes
+_EXPORT_FORMAT = 2  # bump when the exported graph changes
 
 
 def available() -> bool:
-    """Whether onnxruntime can be imported (it is in the ``segmenter`` extra)."""
+    """Whether onnxruntime and onnx (torch's exporter writes with it) can be imported; both
+    are in the ``segmenter`` extra."""
     try:
+        import onnx  # noqa: F401
         import onnxruntime  # noqa: F401
     except ImportError:
         return False
@@ -87,19 +89,30 @@ def export_onnx(model: SegmentationModel, size: tuple[int, int], embed_dim: int)
     images = torch.zeros(2, 3, *size)
     text = torch.zeros(2, embed_dim)
     buf = io.BytesIO()
-    with torch.inference_mode(False), torch.no_grad(), warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # the exporter's deprecation and tracer notices
-        torch.onnx.export(
-            wrapper,
-            (images, text),
-            buf,
-            input_names=["images", "text"],
-            output_names=["logits"],
-            dynamic_axes={"images": {0: "batch"}, "text": {0: "batch"}, "logits": {0: "batch"}},
-            opset_version=18,
-            dynamo=False,
-        )
+    fastpath = torch.backends.mha.get_fastpath_enabled()
+    # nn.MultiheadAttention's inference fast path (a fused native op) has no ONNX symbolic;
+    # traced without it, attention is plain matmuls and softmax that ONNX Runtime fuses again
+    torch.backends.mha.set_fastpath_enabled(False)
+    try:
+        with torch.inference_mode(False), torch.no_grad(), warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # the exporter's deprecation and tracer notices
+            _export(wrapper, images, text, buf)
+    finally:
+        torch.backends.mha.set_fastpath_enabled(fastpath)
     return buf.getvalue()
+
+
+def _export(wrapper: nn.Module, images: torch.Tensor, text: torch.Tensor, buf: io.BytesIO) -> None:
+    torch.onnx.export(
+        wrapper,
+        (images, text),
+        buf,
+        input_names=["images", "text"],
+        output_names=["logits"],
+        dynamic_axes={"images": {0: "batch"}, "text": {0: "batch"}, "logits": {0: "batch"}},
+        opset_version=18,
+        dynamo=False,
+    )
 
 
 def _cached_onnx(model: SegmentationModel, size: tuple[int, int], embed_dim: int) -> bytes:

@@ -5,7 +5,12 @@ reference, both pure step-based state machines (error, q) -> next joint target.
 from __future__ import annotations
 
 from services.servo.analytic import AnalyticController
-from services.servo.broyden import broyden_update, condition_number, jacobian_from_probes
+from services.servo.broyden import (
+    broyden_update,
+    condition_number,
+    jacobian_from_probes,
+    step_lambda,
+)
 from services.servo.controller import (
     AdaptiveGain,
     Command,
@@ -28,4 +33,5 @@ __all__ = [
     "condition_number",
     "dls_solve",
     "jacobian_from_probes",
+    "step_lambda",
 ]

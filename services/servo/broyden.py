@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["broyden_update", "condition_number", "jacobian_from_probes"]
+__all__ = ["broyden_update", "condition_number", "jacobian_from_probes", "step_lambda"]
 
 
 def broyden_update(
@@ -40,6 +40,21 @@ def broyden_update(
     if denom <= 0.0:
         raise ValueError("dq is zero and eps is 0: the update is undefined")
     return J + lam * np.outer(de - J @ dq, dq) / denom
+
+
+def step_lambda(dq_norm: float, lam: float, lam_max: float, full_step: float) -> float:
+    """The update's step size for a motion of ``dq_norm`` (rad): ``lam`` .. ``lam_max``.
+
+    A secant's error from measurement noise scales as ``noise / |dq|``: a large motion's
+    secant is trustworthy and taken (nearly) whole, a small one near the goal, where noise
+    dominates, only nudges ``J`` by the paper's ``lam``. Linear in ``|dq|`` up to ``full_step``.
+    """
+    if not 0.0 < lam <= lam_max <= 1.0:
+        raise ValueError(f"need 0 < lam <= lam_max <= 1, got {lam}, {lam_max}")
+    if not full_step > 0.0:
+        raise ValueError(f"full_step must be > 0, got {full_step}")
+    share = min(1.0, max(0.0, float(dq_norm)) / full_step)
+    return lam + (lam_max - lam) * share
 
 
 def jacobian_from_probes(dqs: np.ndarray, des: np.ndarray) -> np.ndarray:

@@ -60,7 +60,15 @@ class ControllerConfig:
       limit are removed from the solve so the others do the work.
     Jacobian estimation
       ``probe_angle`` 5 deg: exploratory motion per joint (reversed if the limit is closer).
-      ``broyden_lambda`` 0.05 (paper), ``broyden_eps`` 1e-9.
+      ``probe_return`` False: each probe starts where the last one ended (a staircase of
+      ``n`` steps, each secant measured between consecutive frames), so probing costs ``n``
+      steps instead of ``2n``; True moves back after every probe, as the reference practice
+      does, and checks that the error at the base did not drift between returns.
+      ``broyden_lambda`` 0.05 (paper), ``broyden_eps`` 1e-9. ``broyden_lambda_max`` 1.0 and
+      ``broyden_full_step`` 0.05 rad: the step size grows linearly with the measured motion,
+      from ``broyden_lambda`` at rest to ``broyden_lambda_max`` for a motion of
+      ``broyden_full_step`` or more (a large secant is far above noise, a small one is not);
+      ``broyden_lambda_max = broyden_lambda`` is the paper's fixed step.
       ``min_dq_update`` 1e-3 rad, ``min_de_update`` 0.5: skip the Broyden update when the
       measured motion or error change is at noise level (a secant through noise corrupts J).
       ``max_condition`` 1e3 and ``on_ill_conditioned`` "reprobe": a J whose condition number
@@ -90,8 +98,11 @@ class ControllerConfig:
     q_min: tuple[float, ...] | None = None
     q_max: tuple[float, ...] | None = None
     probe_angle: float = math.radians(5.0)
+    probe_return: bool = False
     broyden_lambda: float = 0.05
     broyden_eps: float = 1e-9
+    broyden_lambda_max: float = 1.0
+    broyden_full_step: float = 0.05
     min_dq_update: float = 1e-3
     min_de_update: float = 0.5
     max_condition: float = 1e3
@@ -122,6 +133,12 @@ class ControllerConfig:
                 raise ValueError(f"{name} must be positive and finite, got {value}")
         if not 0.0 < self.broyden_lambda <= 1.0:
             raise ValueError(f"broyden_lambda must be in (0, 1], got {self.broyden_lambda}")
+        if not self.broyden_lambda <= self.broyden_lambda_max <= 1.0:
+            raise ValueError(
+                f"broyden_lambda_max must be in [broyden_lambda, 1], got {self.broyden_lambda_max}"
+            )
+        if not (self.broyden_full_step > 0.0 and math.isfinite(self.broyden_full_step)):
+            raise ValueError(f"broyden_full_step must be > 0, got {self.broyden_full_step}")
         if self.damping < 0.0 or self.broyden_eps < 0.0:
             raise ValueError("damping and broyden_eps must be >= 0")
         if self.min_dq_update < 0.0 or self.min_de_update < 0.0:

@@ -5,7 +5,8 @@ and measured joint angles and returns the next absolute joint target. The plant 
 calls, so every phase that needs a measurement (each exploratory probe, each servo step) is a
 state that lasts one or more steps. No clocks, threads or I/O.
 
-States: ``probing`` (estimating J by moving one joint at a time and back) -> ``servoing``
+States: ``probing`` (estimating J by moving one joint at a time; by default each probe starts
+where the last ended, ``probe_return`` moves back after each) -> ``servoing``
 (``dq = -k J^+ e`` with a Broyden update per step) -> ``converged``; or ``target_lost`` (too
 many missing frames, or the error jumped in a way J cannot explain) or ``failed`` (step budget,
 divergence, no progress, or a J that stays ill-conditioned). Terminal states hold position
@@ -30,7 +31,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from services.servo.broyden import broyden_update, condition_number, jacobian_from_probes
+from services.servo.broyden import (
+    broyden_update,
+    condition_number,
+    jacobian_from_probes,
+    step_lambda,
+)
 from services.servo.config import AdaptiveGain, ControllerConfig
 from services.servo.core import Command, ControllerState, Diagnostics, _ServoCore, dls_solve
 
@@ -52,6 +58,8 @@ class _Probe:
     base_e: np.ndarray
     first_e: np.ndarray
     joint: int = 0
+    target: np.ndarray | None = None
+    reversed: set[int] = field(default_factory=set)
     commanded: list[float] = field(default_factory=list)
     dqs: list[np.ndarray] = field(default_factory=list)
     des: list[np.ndarray] = field(default_factory=list)
@@ -93,6 +101,8 @@ class UIBVSController(_ServoCore):
         """Advance one control period: ``error`` now (None if not found) and measured ``q``."""
         e, qa, decided = self._pre_step(error, q)
         if decided is not None:
+            if e is None and self._state is ControllerState.PROBING:
+                return self._probe_other_way(qa) or decided
             return decided
         assert e is not None
         if self._state is ControllerState.PROBING:
@@ -127,16 +137,50 @@ class UIBVSController(_ServoCore):
         target = p.base_cmd.copy()
         target[j] += signed
         p.commanded.append(signed)
+        p.target = np.clip(target, lo, hi)
         self._reason = (
             f"{reason}; probing joint {j + 1}/{q.size} by {math.degrees(signed):+.2f} deg"
         )
-        return self._command(np.clip(target, lo, hi), q, error_norm=float(np.linalg.norm(p.base_e)))
+        return self._command(p.target.copy(), q, error_norm=float(np.linalg.norm(p.base_e)))
+
+    def _probe_other_way(self, q: np.ndarray) -> Command | None:
+        """A staircase probe that took the target out of view is tried once the other way.
+
+        The secant is still measured from the last pose that saw the target (the probe base),
+        so nothing measured is lost; only the one step spent out of view.
+        """
+        p = self._probe
+        if self.config.probe_return or p is None or p.target is None or p.joint in p.reversed:
+            return None
+        j = p.joint
+        lo, hi = self._limits()
+        signed = -p.commanded[j]
+        if not lo[j] <= p.base_cmd[j] + signed <= hi[j]:
+            return None
+        p.reversed.add(j)
+        p.commanded[j] = signed
+        p.target = p.base_cmd.copy()
+        p.target[j] += signed
+        self._reason = (
+            f"the target left the view while probing joint {j + 1}/{q.size}: probing it by "
+            f"{math.degrees(signed):+.2f} deg instead"
+        )
+        return self._command(p.target.copy(), q, error_norm=None)
 
     def _probe_step(self, e: np.ndarray, q: np.ndarray) -> Command:
         p = self._probe
         if p is None:
             return self._start_probing(e, q, "initial probing")
         e_norm = float(np.linalg.norm(e))
+        if not self.config.probe_return:  # staircase: this probe's end is the next one's base
+            assert p.target is not None
+            p.dqs.append(q - p.base_q)
+            p.des.append(e - p.base_e)
+            p.base_cmd, p.base_q, p.base_e = p.target.copy(), q.copy(), e.copy()
+            p.joint += 1
+            if p.joint < q.size:
+                return self._probe_command(q, "probing")
+            return self._finish_probing(e, q)
         if len(p.dqs) == p.joint:  # this measurement is at the probe position
             p.dqs.append(q - p.base_q)
             p.des.append(e - p.base_e)
@@ -222,7 +266,13 @@ class UIBVSController(_ServoCore):
         if self._e_prev is not None and self._q_prev is not None:
             dq, de = q - self._q_prev, e - self._e_prev
             if np.linalg.norm(dq) >= cfg.min_dq_update and np.linalg.norm(de) >= cfg.min_de_update:
-                J_new = broyden_update(J, dq, de, cfg.broyden_lambda, cfg.broyden_eps)
+                lam = step_lambda(
+                    float(np.linalg.norm(dq)),
+                    cfg.broyden_lambda,
+                    cfg.broyden_lambda_max,
+                    cfg.broyden_full_step,
+                )
+                J_new = broyden_update(J, dq, de, lam, cfg.broyden_eps)
                 c = condition_number(J_new)
                 if c <= cfg.max_condition:
                     self._J, J, updated = J_new, J_new, True

@@ -58,7 +58,7 @@ __all__ = [
 ]
 
 NS: Final = 1_000_000_000
-ORPHAN_FRAMES: Final = 10
+ORPHAN_FRAMES: Final = 5
 """Constraint messages of a task this servo never started before it ends that task."""
 
 

@@ -47,6 +47,9 @@ class LoopConfig:
     """Follow one mask blob: the largest at first, then the one nearest the last principal
     point (as the composer service does by default; ``--no-track`` there)."""
     geometry: ArmGeometry = field(default_factory=ArmGeometry)
+    probe_return: bool = False
+    """Broyden's probing: a staircase (default) or out and back per joint (the reference
+    practice); see :class:`services.servo.ControllerConfig`."""
 
     def __post_init__(self) -> None:
         if self.controller not in ("broyden", "analytic"):
@@ -66,6 +69,7 @@ class LoopConfig:
             max_steps=self.max_steps - 1,  # the controller reports the give-up one call later
             q_min=tuple(float(v) for v in g.lower),
             q_max=tuple(float(v) for v in g.upper),
+            probe_return=self.probe_return,
         )
 
 

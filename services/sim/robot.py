@@ -489,9 +489,7 @@ class SimRobot:
         run = self.run
         if run is None or status.task_id != run.task_id:
             return False
-        converged = status.state == "grasping" or (
-            status.state == "succeeded" and not run.grasp
-        )
+        converged = status.state == "grasping" or (status.state == "succeeded" and not run.grasp)
         if converged and run.converged_at is None:
             run.converged_at = status.step
         if status.state != run.state:
