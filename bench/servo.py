@@ -2,6 +2,7 @@
 
     python bench/servo.py [--n 100] [--seed0 0] [--segmenter oracle] [--constraints p2p,par]
                           [--max-steps 150] [--noise 0] [--json FILE] [--probe-return]
+                          [--paper-lambda]
 
 Each case (scene ``seed:S``, its seeded referent, the scene's own start pose) is run
 once with each controller, side by side, with the oracle segmenter by default so that only the
@@ -42,23 +43,34 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="also run Broyden with the reference out-and-back probing (broyden-return)",
     )
+    ap.add_argument(
+        "--paper-lambda",
+        action="store_true",
+        help="also run Broyden with the paper's fixed step size 0.05 (broyden-paper-lambda; "
+        "with --probe-return also broyden-return-paper-lambda, the paper's whole recipe)",
+    )
     args = ap.parse_args(argv)
 
     segment = load_segment_fn(args.segmenter)
     task = TaskConfig(constraints=tuple(args.constraints.split(",")))
 
-    def loop(controller: str, probe_return: bool = False) -> LoopConfig:
+    def loop(controller: str, probe_return: bool = False, lam_max: float = 1.0) -> LoopConfig:
         return LoopConfig(
             task=task,
             controller=controller,  # type: ignore[arg-type]
             max_steps=args.max_steps,
             noise_sigma=args.noise,
             probe_return=probe_return,
+            broyden_lambda_max=lam_max,
         )
 
     configs = {"broyden": loop("broyden"), "analytic": loop("analytic")}
     if args.probe_return:
         configs["broyden-return"] = loop("broyden", probe_return=True)
+    if args.paper_lambda:
+        configs["broyden-paper-lambda"] = loop("broyden", lam_max=0.05)
+        if args.probe_return:
+            configs["broyden-return-paper-lambda"] = loop("broyden", True, 0.05)
     rows: list[dict] = []
     wall = dict.fromkeys(configs, 0.0)
     steps = dict.fromkeys(configs, 0)
@@ -87,7 +99,7 @@ def main(argv: list[str] | None = None) -> int:
         conv = [r[name]["converged_at"] for r in rows if r[name]["converged_at"] is not None]
         med = statistics.median(conv) if conv else float("nan")
         print(
-            f"{name:14s} success {ok}/{args.n} ({100 * ok / args.n:.1f}%), converged {len(conv)}, "
+            f"{name:27s} success {ok}/{args.n} ({100 * ok / args.n:.1f}%), converged {len(conv)}, "
             f"median steps to convergence {med:g}, failures {dict(fails) or 'none'}, "
             f"{steps[name] / wall[name]:.1f} steps/s, {100 * wall[name] / args.n:.1f} s per "
             "100 scenes"

@@ -50,6 +50,8 @@ class LoopConfig:
     probe_return: bool = False
     """Broyden's probing: a staircase (default) or out and back per joint (the reference
     practice); see :class:`services.servo.ControllerConfig`."""
+    broyden_lambda_max: float = 1.0
+    """The Broyden step size for large motions; 0.05 is the paper's fixed step."""
 
     def __post_init__(self) -> None:
         if self.controller not in ("broyden", "analytic"):
@@ -70,6 +72,7 @@ class LoopConfig:
             q_min=tuple(float(v) for v in g.lower),
             q_max=tuple(float(v) for v in g.upper),
             probe_return=self.probe_return,
+            broyden_lambda_max=self.broyden_lambda_max,
         )
 
 
