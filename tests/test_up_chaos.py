@@ -286,7 +286,7 @@ def test_killing_a_service_mid_task_keeps_the_stack_up(stack: Up, victim: str) -
     before = stack.status_file()
     tid = stack.post("robot-0")
     stack.wait_state(tid, ("servoing",), 30)
-    time.sleep(0.3)  # well into servoing
+    time.sleep(0.05)  # into servoing: the servo converges within about 0.5 s on a quiet machine
     name = victim
     if victim == "segmenter":  # the one segmenting robot-0 now
         with stack.trace.lock:
