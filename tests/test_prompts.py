@@ -221,7 +221,7 @@ def test_mask_for_objects_and_parts() -> None:
 import re  # noqa: E402
 
 from services.world import grammar as G  # noqa: E402
-from services.world import prompts as P  # noqa: E402
+from services.world import rich_prompts as P  # noqa: E402
 
 
 def _heldout_patterns() -> list[re.Pattern[str]]:

@@ -46,12 +46,12 @@ from services.world import (
     get_kind,
     mask_for,
     render_sample,
+    rich_prompts,
     sample_training_prompt,
     scene_from_json,
     scene_to_json,
     test_prompt_samples,
 )
-from services.world import prompts as world_prompts
 
 WORKSPACE_SPLITS: dict[str, int] = {"train": 0, "test": 1}
 RENDER_FORMAT = 1
@@ -289,8 +289,8 @@ class WorkspaceDataset:
             raise ValueError(f"workspace needs n >= 1 and size >= 16, got n={n}, size={size}")
         if not 0.0 <= p_negative <= 1.0:
             raise ValueError(f"p_negative must be in [0, 1], got {p_negative}")
-        if grammar not in world_prompts.GRAMMARS:
-            raise ValueError(f"grammar must be one of {world_prompts.GRAMMARS}, got {grammar!r}")
+        if grammar not in rich_prompts.GRAMMARS:
+            raise ValueError(f"grammar must be one of {rich_prompts.GRAMMARS}, got {grammar!r}")
         if wording not in ("template", "heldout"):
             raise ValueError(f"wording must be 'template' or 'heldout', got {wording!r}")
         if fresh and not train:
@@ -447,7 +447,7 @@ class WorkspaceDataset:
 
     def _train_sample(self, rv: RenderedView, rng: np.random.Generator, source_id: str) -> Sample:
         sampler = (
-            world_prompts.sample_rich_training_prompt
+            rich_prompts.sample_rich_training_prompt
             if self.grammar == "rich"
             else sample_training_prompt
         )
@@ -465,12 +465,12 @@ class WorkspaceDataset:
         source_id = f"workspace/{self.split}/{self.seed}/{k}"
         if which == 2:
             rng = access_rng(self._rng_name + "/absent", self.prompt_seed, 0, k)
-            prompt = world_prompts.absent_test_prompt(rv.scene, rng)
+            prompt = rich_prompts.absent_test_prompt(rv.scene, rng)
             h, w = rv.view.labels.shape
             return Sample(image, np.zeros((h, w), bool), prompt, "negative", f"{source_id}/absent")
         rng, referent = self._test_referent(k, rv)
         if self.wording == "heldout":
-            pair = world_prompts.heldout_test_prompt_samples(rv.scene, referent, rng, view=rv.view)
+            pair = rich_prompts.heldout_test_prompt_samples(rv.scene, referent, rng, view=rv.view)
         else:
             pair = test_prompt_samples(rv.scene, referent, rng, view=rv.view)
         ps = pair[which]
