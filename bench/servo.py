@@ -1,7 +1,7 @@
 """Broyden UIBVS against the analytic-Jacobian reference on the same grasp scenes.
 
     python bench/servo.py [--n 100] [--seed0 0] [--segmenter oracle] [--constraints p2p,par]
-                          [--max-steps 150] [--noise 0] [--json FILE] [--probe-return]
+                          [--max-steps 150] [--noise 0] [--json FILE] [--staircase]
                           [--paper-lambda]
 
 Each case (scene ``seed:S``, its seeded referent, the scene's own start pose) is run
@@ -39,22 +39,24 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--noise", type=float, default=0.0)
     ap.add_argument("--json", metavar="FILE", help="also write every run's numbers here")
     ap.add_argument(
-        "--probe-return",
+        "--staircase",
         action="store_true",
-        help="also run Broyden with the reference out-and-back probing (broyden-return)",
+        help="also run Broyden with staircase probing (broyden-staircase: each probe starts "
+        "where the last ended)",
     )
     ap.add_argument(
         "--paper-lambda",
         action="store_true",
-        help="also run Broyden with the paper's fixed step size 0.05 (broyden-paper-lambda; "
-        "with --probe-return also broyden-return-paper-lambda, the paper's whole recipe)",
+        help="also run Broyden with the paper's fixed step size 0.05 (broyden-paper-lambda: "
+        "with out-and-back probing, the paper's whole recipe; with --staircase also "
+        "broyden-staircase-paper-lambda)",
     )
     args = ap.parse_args(argv)
 
     segment = load_segment_fn(args.segmenter)
     task = TaskConfig(constraints=tuple(args.constraints.split(",")))
 
-    def loop(controller: str, probe_return: bool = False, lam_max: float = 1.0) -> LoopConfig:
+    def loop(controller: str, probe_return: bool = True, lam_max: float = 1.0) -> LoopConfig:
         return LoopConfig(
             task=task,
             controller=controller,  # type: ignore[arg-type]
@@ -65,12 +67,12 @@ def main(argv: list[str] | None = None) -> int:
         )
 
     configs = {"broyden": loop("broyden"), "analytic": loop("analytic")}
-    if args.probe_return:
-        configs["broyden-return"] = loop("broyden", probe_return=True)
+    if args.staircase:
+        configs["broyden-staircase"] = loop("broyden", probe_return=False)
     if args.paper_lambda:
         configs["broyden-paper-lambda"] = loop("broyden", lam_max=0.05)
-        if args.probe_return:
-            configs["broyden-return-paper-lambda"] = loop("broyden", True, 0.05)
+        if args.staircase:
+            configs["broyden-staircase-paper-lambda"] = loop("broyden", False, 0.05)
     rows: list[dict] = []
     wall = dict.fromkeys(configs, 0.0)
     steps = dict.fromkeys(configs, 0)
@@ -99,7 +101,7 @@ def main(argv: list[str] | None = None) -> int:
         conv = [r[name]["converged_at"] for r in rows if r[name]["converged_at"] is not None]
         med = statistics.median(conv) if conv else float("nan")
         print(
-            f"{name:27s} success {ok}/{args.n} ({100 * ok / args.n:.1f}%), converged {len(conv)}, "
+            f"{name:30s} success {ok}/{args.n} ({100 * ok / args.n:.1f}%), converged {len(conv)}, "
             f"median steps to convergence {med:g}, failures {dict(fails) or 'none'}, "
             f"{steps[name] / wall[name]:.1f} steps/s, {100 * wall[name] / args.n:.1f} s per "
             "100 scenes"

@@ -292,6 +292,8 @@ def test_killing_the_last_segmenter_fails_the_task_with_a_reason(oracle_stack: S
         tid = oracle_stack.post(constraints=["p2p", "par"], grasp=True)
         first = masks.recv(timeout=20)
         assert first is not None, oracle_stack.tail()
+        for _ in range(3):  # the task has moved the arm (probing): there is something to hold
+            assert masks.recv(timeout=20) is not None, oracle_stack.tail()
         os.killpg(oracle_stack.sup.pid(first.segmenter), signal.SIGKILL)
         task = oracle_stack.wait_task(tid, 30)  # the servo's --stale-fail is 8 s here
     finally:

@@ -224,7 +224,7 @@ def test_staircase_probing_is_exact_when_joints_lag_and_couple() -> None:
     """Each secant is measured between consecutive frames, so a joint that overshoots or
     drags another along still gives the exact J of a linear plant (the full D is solved)."""
     A = well_conditioned(3)
-    ctrl = UIBVSController()
+    ctrl = UIBVSController(ControllerConfig(probe_return=False))
     q = np.zeros(3)
     drag = np.array([[1.1, 0.0, 0.0], [0.2, 0.9, 0.0], [0.0, -0.1, 1.0]])
     cmd = ctrl.step(A @ q, q)
@@ -266,9 +266,13 @@ def test_converges_on_random_linear_plants(seed: int, m: int) -> None:
     assert hist[-1].state is S.CONVERGED, hist[-1].reason
     np.testing.assert_allclose(ctrl.jacobian, A, atol=1e-6)  # linear: probing is exact
     ref = run(AnalyticController(lambda q: A), lambda q: A @ (q - q_star), np.zeros(3))
-    # the staircase probes move the arm (towards the goal or away), so Broyden may even
-    # finish first; it never costs more than its 3 probes and two halvings of the error
-    assert len(hist) <= len(ref) + 3 + 2
+    assert len(ref) <= len(hist) <= len(ref) + 6  # the same servo steps after 6 probing ones
+    stair = run(UIBVSController(ControllerConfig(probe_return=False)),
+                lambda q: A @ (q - q_star), np.zeros(3))  # fmt: skip
+    assert stair[-1].state is S.CONVERGED, stair[-1].reason
+    # the staircase's probes move the arm (towards the goal or away), so it may even finish
+    # first; it never costs more than its 3 probes and two halvings of the error
+    assert len(stair) <= len(ref) + 3 + 2
 
 
 # --------------------------------------------------------------------------- guards
@@ -328,7 +332,7 @@ def test_a_target_lost_while_servoing_is_sought_where_it_was_seen_then_reprobed(
 
 def test_missing_frame_during_out_and_back_probing_holds_the_probe() -> None:
     A = well_conditioned(6)
-    ctrl = UIBVSController(ControllerConfig(probe_return=True))
+    ctrl = UIBVSController()  # out and back is the default
     q = np.zeros(3)
     first = ctrl.step(A @ (q - 0.2), q)
     held = ctrl.step(None, q)
@@ -340,7 +344,7 @@ def test_missing_frame_during_out_and_back_probing_holds_the_probe() -> None:
 
 def test_a_staircase_probe_that_loses_the_target_is_tried_the_other_way_once() -> None:
     A = well_conditioned(6)
-    ctrl = UIBVSController()
+    ctrl = UIBVSController(ControllerConfig(probe_return=False))
     q = np.zeros(3)
     d = math.radians(5)
     first = ctrl.step(A @ (q - 0.2), q)
@@ -453,17 +457,24 @@ def test_divergence_reprobes_then_fails() -> None:
 
         def plant(q: np.ndarray) -> np.ndarray:
             calls["n"] += 1
-            sign = 1.0 if calls["n"] <= 3 else -1.0  # flips once the 3 probes are done
+            sign = 1.0 if calls["n"] <= 6 else -1.0  # flips once the 6 probing steps are done
             return sign * (A @ (q - 0.3))
 
         return plant
 
-    cfg = ControllerConfig(max_reprobes=1, jump_threshold=None)
+    # with the paper's small fixed step the updates cannot follow the flip, so the guard acts
+    # (the adaptive step may repair J along the motion before |e| triples)
+    paper = {"broyden_lambda_max": 0.05, "jump_threshold": None}
+    cfg = ControllerConfig(max_reprobes=1, **paper)
     hist = run(UIBVSController(cfg), flipping_plant(), np.zeros(3))
     assert any("re-probing (1/1): diverging" in c.reason for c in hist)
     assert hist[-1].state is S.CONVERGED
 
-    cfg = ControllerConfig(max_reprobes=0, jump_threshold=None)
+    adaptive = run(UIBVSController(ControllerConfig(jump_threshold=None)), flipping_plant(),
+                   np.zeros(3))  # fmt: skip
+    assert adaptive[-1].state is S.CONVERGED, adaptive[-1].reason
+
+    cfg = ControllerConfig(max_reprobes=0, **paper)
     hist = run(UIBVSController(cfg), flipping_plant(), np.zeros(3))
     assert hist[-1].state is S.FAILED and "diverging" in hist[-1].reason
 

@@ -364,9 +364,27 @@ def test_the_hold_threshold_follows_a_slow_pipeline_within_bounds() -> None:
             runner.on_joints(js, t)
             runner.on_constraints(c, t)
         assert runner.hold_after_s() == pytest.approx(want), period_s
-    # no fresh constraints for 0.3 s at a 0.4 s pipeline: not held yet; at 0.55 s: held
+    # the task has sent no command yet: the arm is where it was, nothing to hold
+    assert not any(cmd.hold for cmd in runner.tick(t + int(0.55 * NS)).commands)
+    # once it moved the arm: no fresh constraints for 0.3 s at a 0.4 s pipeline is not held
+    # yet; at 0.55 s it is
+    runner._last_cmd_ns = t
     assert not any(cmd.hold for cmd in runner.tick(t + int(0.3 * NS)).commands)
     assert any(cmd.hold for cmd in runner.tick(t + int(0.55 * NS)).commands)
+
+
+def test_no_hold_before_a_tasks_first_command() -> None:
+    """A slow first segmentation (the watchdog's threshold passes before the first constraints)
+    must not command a hold: the task has not moved the arm, and a hold steps the physics."""
+    runner = TaskRunner(ROBOT, itertools.count().__next__, RunnerConfig(stale_hold_s=0.15))
+    plant = Plant()
+    runner.on_task(spec(), 0)
+    js, _ = observe(plant, int(0.01 * NS))
+    runner.on_joints(js, int(0.01 * NS))
+    out = runner.tick(int(1.0 * NS))
+    assert not out.commands
+    t, states = drive(runner, plant, int(1.0 * NS))
+    assert states[-1] == "succeeded", states
 
 
 def test_a_restarted_servo_ends_the_task_it_lost_instead_of_ignoring_it() -> None:

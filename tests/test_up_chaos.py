@@ -396,3 +396,20 @@ def test_a_task_that_ends_before_the_sim_starts_it_does_not_wedge_the_robot(stac
     c = stack.post("robot-1")
     done = stack.wait_state(c, TERMINAL, 60)
     assert done["state"] == "succeeded", done
+
+
+def test_a_router_restart_with_a_segmenter_dying_meanwhile_leaves_every_robot_served(
+    stack: Up,
+) -> None:
+    """The router and one of two segmenters die together, so no router is left to tell the
+    other segmenter that the dead one's liveliness token went away. After `up` has restarted
+    both, each robot must be segmented by a live segmenter again: tasks on both succeed."""
+    stack.wait_all_live()
+    for name in ("router", "segmenter-1"):
+        os.kill(stack.pid(name), signal.SIGKILL)
+    stack.wait_all_live(120)
+    tids = [stack.post(robot) for robot in ("robot-0", "robot-1")]
+    for tid in tids:
+        task = stack.wait_state(tid, TERMINAL, 90)
+        assert task["state"] == "succeeded", task
+    assert stack.proc.poll() is None

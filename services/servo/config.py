@@ -60,10 +60,12 @@ class ControllerConfig:
       limit are removed from the solve so the others do the work.
     Jacobian estimation
       ``probe_angle`` 5 deg: exploratory motion per joint (reversed if the limit is closer).
-      ``probe_return`` False: each probe starts where the last one ended (a staircase of
-      ``n`` steps, each secant measured between consecutive frames), so probing costs ``n``
-      steps instead of ``2n``; True moves back after every probe, as the reference practice
-      does, and checks that the error at the base did not drift between returns.
+      ``probe_return`` True: move back after every probe, as the reference practice does, and
+      check that the error at the base did not drift between returns (``2n`` steps). False: a
+      staircase, each probe starting where the last ended (``n`` steps, each secant measured
+      between consecutive frames); it is 2 steps faster, but the view drifts by all ``n``
+      probes, and on the bus a drifting view let the composer's blob tracking switch from the
+      demo's banana to the lemon beside it, which out and back does not.
       ``broyden_lambda`` 0.05 (paper), ``broyden_eps`` 1e-9. ``broyden_lambda_max`` 1.0 and
       ``broyden_full_step`` 0.05 rad: the step size grows linearly with the measured motion,
       from ``broyden_lambda`` at rest to ``broyden_lambda_max`` for a motion of
@@ -98,7 +100,7 @@ class ControllerConfig:
     q_min: tuple[float, ...] | None = None
     q_max: tuple[float, ...] | None = None
     probe_angle: float = math.radians(5.0)
-    probe_return: bool = False
+    probe_return: bool = True
     broyden_lambda: float = 0.05
     broyden_eps: float = 1e-9
     broyden_lambda_max: float = 1.0

@@ -5,8 +5,8 @@ and measured joint angles and returns the next absolute joint target. The plant 
 calls, so every phase that needs a measurement (each exploratory probe, each servo step) is a
 state that lasts one or more steps. No clocks, threads or I/O.
 
-States: ``probing`` (estimating J by moving one joint at a time; by default each probe starts
-where the last ended, ``probe_return`` moves back after each) -> ``servoing``
+States: ``probing`` (estimating J by moving one joint at a time and back, or with
+``probe_return=False`` as a staircase, each probe starting where the last ended) -> ``servoing``
 (``dq = -k J^+ e`` with a Broyden update per step) -> ``converged``; or ``target_lost`` (too
 many missing frames, or the error jumped in a way J cannot explain) or ``failed`` (step budget,
 divergence, no progress, or a J that stays ill-conditioned). Terminal states hold position

@@ -372,7 +372,12 @@ class TaskRunner:
             )
             out.commands.append(self._hold_command(task))
             out.statuses.append(self._status(task))
-        elif stale > self.hold_after_s() and not self._holding and self.latest_joints:
+        elif (
+            stale > self.hold_after_s()
+            and not self._holding
+            and self.latest_joints
+            and self._last_cmd_ns is not None  # before the task's first command: nothing moves
+        ):
             self._holding = True
             task.reason = f"constraints stale for {stale:.1f} s; holding the arm still"
             hold = self._hold_command(task)

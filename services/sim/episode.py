@@ -37,6 +37,11 @@ class LoopConfig:
     task: TaskConfig = field(default_factory=TaskConfig)
     controller: ControllerName = "broyden"
     control_period: float = 0.3
+    pipeline_period: float = 0.05
+    """Simulated wall time of one camera-to-command exchange, which the servo's watchdog and
+    timeouts count (the bus's loop takes 40-70 ms a step here). It must stay below the
+    watchdog's 0.15 s, as on the bus: with the control period in its place the watchdog held
+    the arm after the first probe, which the bus never does."""
     max_steps: int = 150
     tolerance: float = 2.0
     gain: float = 0.5
@@ -47,15 +52,17 @@ class LoopConfig:
     """Follow one mask blob: the largest at first, then the one nearest the last principal
     point (as the composer service does by default; ``--no-track`` there)."""
     geometry: ArmGeometry = field(default_factory=ArmGeometry)
-    probe_return: bool = False
-    """Broyden's probing: a staircase (default) or out and back per joint (the reference
-    practice); see :class:`services.servo.ControllerConfig`."""
+    probe_return: bool = True
+    """Broyden's probing: out and back per joint (the reference practice; default) or a
+    staircase; see :class:`services.servo.ControllerConfig`."""
     broyden_lambda_max: float = 1.0
     """The Broyden step size for large motions; 0.05 is the paper's fixed step."""
 
     def __post_init__(self) -> None:
         if self.controller not in ("broyden", "analytic"):
             raise ValueError(f"controller must be 'broyden' or 'analytic', got {self.controller!r}")
+        if not 0.001 <= self.pipeline_period <= 5.0:
+            raise ValueError(f"pipeline_period must be in [0.001, 5] s, got {self.pipeline_period}")
         if not 0.01 <= self.control_period <= 5.0:
             raise ValueError(f"control_period must be in [0.01, 5] s, got {self.control_period}")
         if self.max_steps < 2:

@@ -239,7 +239,7 @@ def run_grasp(
 
     deliver(runner.on_task(spec, sim.now_ns()))
     # every controller call takes one exchange, the grasp a few more, timeouts a few periods
-    limit = cfg.max_steps + 10 + int(30 / cfg.control_period)
+    limit = cfg.max_steps + 10 + int(30 / cfg.pipeline_period)
     for _ in range(limit):
         if final:
             break
@@ -260,7 +260,7 @@ def run_grasp(
                 cons = to_message(mask, comp, next(ids), sim.advance(1e-6))
                 plant.on_constraints(cons, mask.prob)
                 deliver(runner.on_constraints(cons, sim.advance(1e-6)))
-        deliver(runner.tick(sim.advance(cfg.control_period)))
+        deliver(runner.tick(sim.advance(cfg.pipeline_period)))
     status = final[0] if final else None
     result = plant.result(status, wall_s=clock() - wall0)
     result.notes += [n.text for n in composer.drain_notes()]
