@@ -12,10 +12,12 @@ many missing frames, or the error jumped in a way J cannot explain) or ``failed`
 divergence, no progress, or a J that stays ill-conditioned). Terminal states hold position
 until :meth:`reset`.
 
-Probing gives J exact up to curvature and noise, so servoing starts at analytic-Jacobian speed;
-the paper's small ``lam = 0.05`` then only slowly tracks how J changes along the path, and the
-guards below (re-probe on ill-conditioning, divergence or a stall) cover the cases where that
-is too slow.
+Probing gives J exact up to curvature and noise (a secant over 5 degrees), so servoing starts
+near analytic-Jacobian speed. The update's step grows with the motion (``step_lambda``): a large
+step's secant is taken nearly whole, which corrects the probed J along the path at once, while
+small steps near the goal, where noise dominates, only nudge it by the paper's ``lam = 0.05``.
+The guards below (re-probe on ill-conditioning, divergence or a stall) cover the cases where
+that is not enough.
 
 This module holds the UIBVS-specific part, probing and the Broyden update; the guarded step
 law both controllers share is in :mod:`services.servo.core` and the parameters are in
