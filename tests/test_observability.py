@@ -483,8 +483,6 @@ def test_servo_counts_commands_loop_rate_holds_and_outcomes(
         start = TaskSpec(robot=robot, frame_id=0, task_id=tid, prompt="the banana")
         publish(peer, start)
         svc.wait(lambda s: value(s, "promptservo_tasks_active") == 1, "task running")
-        joints()  # a joint state, then silence: the watchdog holds the arm
-        svc.wait(lambda s: value(s, "promptservo_watchdog_holds_total", robot=robot) >= 1, "hold")
 
         def step(samples: Samples) -> bool:
             if value(samples, "promptservo_commands_out_total", robot=robot, kind="move") >= 3:
@@ -497,7 +495,11 @@ def test_servo_counts_commands_loop_rate_holds_and_outcomes(
             publish(peer, c)
             return False
 
-        got = svc.wait(step, "three controller steps", timeout=15)
+        svc.wait(step, "three controller steps", timeout=15)
+        joints()  # a joint state, then silence: the watchdog holds the arm it moved
+        got = svc.wait(
+            lambda s: value(s, "promptservo_watchdog_holds_total", robot=robot) >= 1, "hold"
+        )
         assert value(got, "promptservo_constraints_in_total", robot=robot) >= 3
         assert value(got, "promptservo_joint_states_in_total", robot=robot) >= 3
         assert value(got, "promptservo_commands_out_total", robot=robot, kind="hold") >= 1
