@@ -347,32 +347,25 @@ class TaskRunner:
             }
             if gone:
                 what = ", ".join(f"{n} (for {s:.1f} s)" for n, s in sorted(gone.items()))
-                self._end(
+                return self._fail_holding(
                     task,
-                    "failed",
                     f"no live {what}: its liveliness token vanished, so it stopped or lost the "
                     "bus; the arm holds still",
                     now_ns,
                 )
-                out.commands.append(self._hold_command(task))
-                out.statuses.append(self._status(task))
-                return out
         if task.state == "grasping":
             if now_ns - self._grasp_sent_ns > self.config.gripper_timeout_s * NS:
                 out.extend(self._grasp_timeout(task, now_ns))
             return out
         stale = (now_ns - self._last_fresh_ns) / NS
         if stale > self.config.stale_fail_s:
-            self._end(
+            return self._fail_holding(
                 task,
-                "failed",
                 f"no constraints for robot {self.robot} for {stale:.1f} s: is a segmenter "
                 "(with this robot's camera) and a composer running?",
                 now_ns,
             )
-            out.commands.append(self._hold_command(task))
-            out.statuses.append(self._status(task))
-        elif (
+        if (
             stale > self.hold_after_s()
             and not self._holding
             and self.latest_joints
@@ -396,6 +389,11 @@ class TaskRunner:
             out.commands.append(hold)
             out.statuses.append(self._status(task))
         return out
+
+    def _fail_holding(self, task: _Task, reason: str, now_ns: int) -> Outputs:
+        """End ``task`` as failed and hold the arm where it is."""
+        self._end(task, "failed", reason, now_ns)
+        return Outputs(commands=[self._hold_command(task)], statuses=[self._status(task)])
 
     def hold_after_s(self) -> float:
         """The watchdog's hold threshold now: ``stale_hold_s``, or ``hold_factor`` times the
