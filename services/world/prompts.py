@@ -17,7 +17,7 @@ so their mask is empty (CLIPSeg-style negatives, p = 0.2).
 from __future__ import annotations
 
 import re
-from collections.abc import Collection, Iterable, Sequence
+from collections.abc import Callable, Collection, Iterable, Sequence
 from dataclasses import dataclass
 from typing import Literal, NamedTuple
 
@@ -457,19 +457,54 @@ def sample_training_prompt(
         raise ValueError(f"p_negative must be in [0, 1], got {p_negative}")
     seen, targets, part_px = _visible_sets(view, min_pixels)
     if rng.random() >= p_negative:
-        cands = [o for o in scene.objects if targets is None or o.id in targets]
-        order = rng.permutation(len(cands)) if cands else []
-        want_aff = rng.random() < 0.5
-        for i in order:
-            obj = cands[int(i)]
-            for kind in ("affordance", "object") if want_aff else ("object", "affordance"):
-                got = _positive(obj, scene, kind, rng, seen, part_px, min_pixels)
-                if got is not None:
-                    return got
+        got = first_positive(
+            scene,
+            targets,
+            rng,
+            lambda obj, kind: _positive(obj, scene, kind, rng, seen, part_px, min_pixels),
+        )
+        if got is not None:
+            return got
     neg = negative_prompt(scene, rng)
     if neg is not None:
         return PromptSample(neg, "negative", None)
     raise ValueError("this scene has every kind in it: no negative prompt, and no positive one")
+
+
+def first_positive(
+    scene: Scene,
+    targets: Collection[int] | None,
+    rng: np.random.Generator,
+    attempt: Callable[[SceneObject, str], PromptSample | None],
+) -> PromptSample | None:
+    """The first prompt ``attempt(obj, kind)`` gives over the candidate objects in random order,
+    trying "object" and "affordance" in an order drawn once (half each); None if none gives one.
+    Both grammars' training samplers draw their positives through this."""
+    cands = [o for o in scene.objects if targets is None or o.id in targets]
+    order = rng.permutation(len(cands)) if cands else []
+    want_aff = rng.random() < 0.5
+    for i in order:
+        obj = cands[int(i)]
+        for kind in ("affordance", "object") if want_aff else ("object", "affordance"):
+            got = attempt(obj, kind)
+            if got is not None:
+                return got
+    return None
+
+
+def parts_to_try(
+    obj: SceneObject,
+    part_px: dict[tuple[int, str], int] | None,
+    min_pixels: int,
+    rng: np.random.Generator,
+) -> list[str]:
+    """``obj``'s parts with at least a third of ``min_pixels`` in view (all without a view), in
+    random order."""
+    parts = list(get_kind(obj.kind).part_names)
+    if part_px is not None:
+        parts = [p for p in parts if part_px.get((obj.id, p), 0) >= max(1, min_pixels // 3)]
+    rng.shuffle(parts)
+    return parts
 
 
 def _positive(
@@ -486,11 +521,7 @@ def _positive(
         if not ps:
             return None
         return PromptSample(ps[int(rng.integers(len(ps)))], "object", Referent(obj.id))
-    parts = list(get_kind(obj.kind).part_names)
-    if part_px is not None:
-        parts = [p for p in parts if part_px.get((obj.id, p), 0) >= max(1, min_pixels // 3)]
-    rng.shuffle(parts)
-    for p in parts:
+    for p in parts_to_try(obj, part_px, min_pixels, rng):
         ps = affordance_prompts(obj, p, scene, visible=seen)
         if ps:
             return PromptSample(ps[int(rng.integers(len(ps)))], "affordance", Referent(obj.id, p))

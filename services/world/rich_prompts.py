@@ -33,7 +33,9 @@ from services.world.prompts import (
     _matches,
     _visible_sets,
     descriptions,
+    first_positive,
     negative_prompt,
+    parts_to_try,
 )
 from services.world.render import View
 from services.world.scene import Scene, SceneObject
@@ -283,29 +285,20 @@ def sample_rich_training_prompt(
     layout = layout_of(view) if view is not None else None
     width = view.labels.shape[1] if view is not None else 0
     if rng.random() >= p_negative:
-        cands = [o for o in scene.objects if targets is None or o.id in targets]
-        order = rng.permutation(len(cands)) if cands else []
-        want_aff = rng.random() < 0.5
-        for i in order:
-            obj = cands[int(i)]
-            for kind in ("affordance", "object") if want_aff else ("object", "affordance"):
-                if kind == "object":
-                    got = rich_object_prompt(
-                        obj, scene, rng, visible=seen, layout=layout, width=width
-                    )
-                    if got is not None:
-                        return PromptSample(got, "object", Referent(obj.id))
-                    continue
-                parts = list(get_kind(obj.kind).part_names)
-                if part_px is not None:
-                    parts = [
-                        p for p in parts if part_px.get((obj.id, p), 0) >= max(1, min_pixels // 3)
-                    ]
-                rng.shuffle(parts)
-                for p in parts:
-                    got = rich_part_prompt(obj, p, scene, rng, visible=seen)
-                    if got is not None:
-                        return PromptSample(got, "affordance", Referent(obj.id, p))
+
+        def attempt(obj: SceneObject, kind: str) -> PromptSample | None:
+            if kind == "object":
+                got = rich_object_prompt(obj, scene, rng, visible=seen, layout=layout, width=width)
+                return None if got is None else PromptSample(got, "object", Referent(obj.id))
+            for p in parts_to_try(obj, part_px, min_pixels, rng):
+                got = rich_part_prompt(obj, p, scene, rng, visible=seen)
+                if got is not None:
+                    return PromptSample(got, "affordance", Referent(obj.id, p))
+            return None
+
+        positive = first_positive(scene, targets, rng, attempt)
+        if positive is not None:
+            return positive
     for _ in range(4):
         neg = absent_prompt(scene, rng)
         if neg is not None:
