@@ -267,12 +267,10 @@ class UIBVSController(_ServoCore):
         updated, note = False, ""
         if self._e_prev is not None and self._q_prev is not None:
             dq, de = q - self._q_prev, e - self._e_prev
-            if np.linalg.norm(dq) >= cfg.min_dq_update and np.linalg.norm(de) >= cfg.min_de_update:
+            moved = float(np.linalg.norm(dq))
+            if moved >= cfg.min_dq_update and np.linalg.norm(de) >= cfg.min_de_update:
                 lam = step_lambda(
-                    float(np.linalg.norm(dq)),
-                    cfg.broyden_lambda,
-                    cfg.broyden_lambda_max,
-                    cfg.broyden_full_step,
+                    moved, cfg.broyden_lambda, cfg.broyden_lambda_max, cfg.broyden_full_step
                 )
                 J_new = broyden_update(J, dq, de, lam, cfg.broyden_eps)
                 c = condition_number(J_new)
