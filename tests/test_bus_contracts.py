@@ -100,6 +100,7 @@ def samples() -> dict[str, Message]:
             task_id="t-7",
             verdict="failed",
             verdict_reason="wrong_object: closed on mug-1, not banana-2",
+            command_id=41,
         ),
         "joints-minimal": JointState(robot="arm-1", frame_id=11, q=np.array([1.0, 2.0])),
         "joints-empty": JointState(robot="arm-1", frame_id=12, q=[]),
@@ -297,7 +298,13 @@ def test_joint_state_verdict_needs_its_task_and_a_known_value() -> None:
     assert (back.task_id, back.verdict, back.verdict_reason) == (
         "t-7", "failed", "wrong_object: closed on mug-1, not banana-2"
     )  # fmt: skip
-    assert JointState.VERSION == 3  # v2 added task_id / verdict / verdict_reason; v3 referent
+    assert back.command_id == 41
+    # v2 added task_id / verdict / verdict_reason; v3 referent; v4 command_id
+    assert JointState.VERSION == 4
+    with pytest.raises(ContractError, match="command_id must be >= 0"):
+        JointState(robot="arm-1", frame_id=1, q=[0.0], command_id=-1)
+    with pytest.raises(ContractError, match="command_id must be an integer"):
+        JointState(robot="arm-1", frame_id=1, q=[0.0], command_id=1.5)  # type: ignore[arg-type]
     with pytest.raises(ContractError, match="needs the task_id"):
         JointState(robot="arm-1", frame_id=1, q=[0.0], verdict="succeeded")
     with pytest.raises(ContractError, match="'succeeded', 'failed' or null"):

@@ -44,15 +44,33 @@ def test_active_tasks_follow_specs_and_terminal_statuses() -> None:
     table = ActiveTasks()
     table.on_task(spec("r1", "a"))
     table.on_task(spec("r1", "a"))  # the gateway re-sends: idempotent
-    table.on_task(spec("r1", "b"))  # the servo refuses a second task: keep the first
+    table.on_task(spec("r1", "b"))  # a second task waits behind the first
     table.on_task(spec("r2", "c"))
     assert table.robots == ["r1", "r2"] and table.get("r1").task_id == "a"  # type: ignore[union-attr]
+    table.on_status(TaskStatus(robot="r1", frame_id=1, task_id="b", state="failed"))  # refused
     table.on_status(TaskStatus(robot="r1", frame_id=1, task_id="a", state="servoing"))
-    assert table.get("r1") is not None
+    assert table.get("r1").task_id == "a"  # type: ignore[union-attr]
     table.on_status(TaskStatus(robot="r1", frame_id=2, task_id="a", state="failed"))
     table.on_task(spec("r2", "c", action="cancel"))
-    assert table.robots == []
+    assert table.robots == []  # b ended while waiting: it does not start after a
     table.on_task(spec("r2", "c"))  # a late duplicate of an ended task does not revive it
+    assert table.robots == []
+
+
+def test_a_task_started_before_the_last_ones_end_is_read_still_gets_segmented() -> None:
+    """The gateway starts the next task as soon as the last one ends; the segmenter may read
+    the new start (task key) before the old end (status key). The robot must not be dropped."""
+    table = ActiveTasks()
+    table.on_task(spec("r1", "a"))
+    table.on_task(spec("r1", "b"))
+    table.on_task(spec("r1", "b"))  # re-sent while waiting: still one entry
+    table.on_task(spec("r1", "c"))
+    table.on_status(TaskStatus(robot="r1", frame_id=3, task_id="a", state="succeeded"))
+    assert table.get("r1").task_id == "b"  # type: ignore[union-attr]
+    assert table.snapshot() == {"r1": ("b", "the red apple")}
+    table.on_task(spec("r1", "b", action="cancel"))
+    assert table.get("r1").task_id == "c"  # type: ignore[union-attr]
+    table.on_status(TaskStatus(robot="r1", frame_id=4, task_id="c", state="failed"))
     assert table.robots == []
 
 

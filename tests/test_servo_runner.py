@@ -247,6 +247,46 @@ def test_a_watchdog_hold_counts_as_the_last_command() -> None:
     assert runner.on_constraints(c, hold_at + 11).commands
 
 
+def test_a_hold_the_robot_applies_after_the_next_command_was_sent_is_not_its_result() -> None:
+    """The CI failure "joint 1 did not move during probing": the watchdog held while a frame of
+    the last probe's return was in the pipeline; that frame stepped the controller (the next
+    probe went out), then the robot applied the hold late, and the hold's frame, stamped after
+    the probe was sent, passed for the probe's result. ``JointState.command_id`` tells them
+    apart: only a frame after the probe's own command counts."""
+    cfg = RunnerConfig(stale_hold_s=0.5, stale_fail_s=5.0)
+    runner = TaskRunner(ROBOT, itertools.count().__next__, cfg)
+    plant = Plant()
+    applied: list[int | None] = [None]
+
+    def frame(t: int) -> tuple[JointState, Constraints]:
+        js, c = observe(plant, t)
+        return js.replace(command_id=applied[-1]), c
+
+    runner.on_task(spec(), 0)
+    js, c = frame(10)
+    runner.on_joints(js, 10)
+    (probe1,) = runner.on_constraints(c, 20).commands  # probe joint 1 out
+    plant.q, applied[-1] = probe1.q_target.copy(), probe1.frame_id
+    js, c = frame(30)  # the probe's result, on its way through a slow segmenter
+    runner.on_joints(js, 30)
+    hold_at = int(0.6 * NS)
+    (hold,) = runner.tick(hold_at).commands  # the robot is seen after the probe: keep it
+    assert hold.hold
+    (back,) = runner.on_constraints(c, hold_at + 1).commands  # the pipelined frame counts
+    assert not back.hold
+    # the robot applies the hold only now, after the return was sent: its frame is stamped
+    # after that command, but shows the probe's state, not the return's
+    applied.append(hold.frame_id)
+    js, c = frame(hold_at + 10)
+    runner.on_joints(js, hold_at + 10)
+    assert runner.on_constraints(c, hold_at + 11).commands == []
+    plant.q, applied[-1] = back.q_target.copy(), back.frame_id
+    js, c = frame(hold_at + 20)
+    runner.on_joints(js, hold_at + 20)
+    (probe2,) = runner.on_constraints(c, hold_at + 21).commands
+    assert probe2.q_target[1] != back.q_target[1]  # joint 2's probe: the return was measured
+
+
 def test_the_robots_grasp_verdict_decides_the_outcome() -> None:
     """A robot that judges grasps (the sim knows the target) overrides "something is held"."""
 

@@ -140,10 +140,13 @@ class JointState(Message):
     assuming success. Robots that cannot judge leave ``verdict`` as None. Version 3 adds
     ``referent``: the object the task's prompt refers to, for a robot whose world can tell (the
     simulator's description grammar); None elsewhere. It is only reported, never servoed on.
+    Version 4 adds ``command_id``: the ``frame_id`` of the last :class:`JointCommand` the robot
+    applied, so the servo knows which command a measurement follows. Send times and state
+    stamps cannot tell: a hold the robot applies late is stamped after a newer command was sent.
     """
 
     TYPE: ClassVar[str] = "joints"
-    VERSION: ClassVar[int] = 3
+    VERSION: ClassVar[int] = 4
     ARRAYS: ClassVar[Mapping[str, ArraySpec]] = {
         "q": ArraySpec(_F8, finite=True),
         "dq": ArraySpec(_F8, optional=True, finite=True),
@@ -166,6 +169,9 @@ class JointState(Message):
     verdict_reason: str = ""
     referent: str | None = None
     """Id of the object the task's prompt refers to, when the robot's world can tell."""
+    command_id: int | None = None
+    """``frame_id`` of the last command applied; None before any, or from a robot that does
+    not say (the servo then orders measurements by stamp alone)."""
 
     def _validate(self) -> None:
         if self.dq is not None and self.dq.shape != self.q.shape:
@@ -175,6 +181,7 @@ class JointState(Message):
         self._set("grasped", _str(self.grasped, "grasped", optional=True))
         self._set("referent", _str(self.referent, "JointState.referent", optional=True))
         self._set("task_id", _str(self.task_id, "JointState.task_id", optional=True))
+        self._set("command_id", _int(self.command_id, "JointState.command_id", optional=True))
         self._set("verdict_reason", _str(self.verdict_reason, "JointState.verdict_reason"))
         if self.verdict not in (None, "succeeded", "failed"):
             raise ContractError(

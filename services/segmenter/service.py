@@ -103,11 +103,18 @@ class Active:
 class ActiveTasks:
     """Robot -> its active task, from TaskSpec and TaskStatus messages (idempotent).
 
+    A task that arrives for a robot whose task has not ended here yet waits behind it: the
+    last task's end (its terminal status) and the next task's start travel on different keys,
+    so the start may be read first, and a robot runs one task at a time (the servo refuses a
+    second; its refusal ends the waiting one here too).
+
     Thread-safe: the service thread updates it, the info responder reads :meth:`snapshot`.
     """
 
     def __init__(self, remember: int = 1024) -> None:
         self._active: dict[str, Active] = {}
+        self._waiting: dict[str, dict[str, Active]] = {}
+        """Robot -> the tasks that arrived while it had one, oldest first."""
         self._ended: dict[str, None] = {}
         self._remember = remember
         self._lock = threading.Lock()
@@ -136,17 +143,33 @@ class ActiveTasks:
         self._ended[task_id] = None
         while len(self._ended) > self._remember:
             self._ended.pop(next(iter(self._ended)))
+        for queue in self._waiting.values():
+            queue.pop(task_id, None)
         for robot, act in list(self._active.items()):
             if act.task_id == task_id:
                 del self._active[robot]
+                queue = self._waiting.get(robot)
+                if queue:  # the next task of this robot starts here now
+                    tid = next(iter(queue))
+                    self._active[robot] = queue.pop(tid)
+                if not queue:
+                    self._waiting.pop(robot, None)
 
     def on_task(self, spec: TaskSpec) -> None:
         if spec.action == "cancel":
             self._forget(spec.task_id)
-        else:
-            with self._lock:
-                if spec.task_id not in self._ended and spec.robot not in self._active:
-                    self._active[spec.robot] = Active(spec.task_id, spec.prompt)
+            return
+        with self._lock:
+            if spec.task_id in self._ended:
+                return
+            act = self._active.get(spec.robot)
+            if act is None:
+                self._active[spec.robot] = Active(spec.task_id, spec.prompt)
+            elif act.task_id != spec.task_id:
+                queue = self._waiting.setdefault(spec.robot, {})
+                queue.setdefault(spec.task_id, Active(spec.task_id, spec.prompt))
+                while len(queue) > 16:  # a robot's backlog of starts never ended: keep the last
+                    queue.pop(next(iter(queue)))
 
     def on_status(self, status: TaskStatus) -> None:
         if status.terminal:

@@ -11,11 +11,13 @@ measures the motion it commanded). Over a bus, a constraint may come from a fram
 older than the last command (still in the pipeline, or re-published while the command was in
 flight), so a constraint is only used when its camera frame's ``stamp_ns`` (when the robot
 reached the state it shows) is later than the last command, or for the first step, later than
-the task's ``created_ns``. With ``settle`` (robots streaming at their own rate) the arm must
-also have reached the command or come to rest (blocked, or clipped at a joint limit), or a
-settle timeout must have passed. The joint angles used are
-the ones measured with that very frame (the sim gives a capture's camera frame and joint state
-the same ``frame_id``), so error and angles always belong together.
+the task's ``created_ns``; and, from a robot that reports ``JointState.command_id``, only when
+the robot's last applied command is that command (or a hold keeping its state): a hold applied
+late is stamped after a newer command was sent, yet shows the older state. With ``settle``
+(robots streaming at their own rate) the arm must also have reached the command or come to
+rest (blocked, or clipped at a joint limit), or a settle timeout must have passed. The joint
+angles used are the ones measured with that very frame (the sim gives a capture's camera frame
+and joint state the same ``frame_id``), so error and angles always belong together.
 
 Watchdog: with no fresh constraints for :meth:`TaskRunner.hold_after_s` (``stale_hold_s``, 0.15 s,
 longer only while the pipeline itself runs slower) the arm is told to hold still; after
@@ -206,6 +208,9 @@ class TaskRunner:
         self._joints: deque[JointState] = deque(maxlen=self.config.joint_history)
         self._last_cmd_q: np.ndarray | None = None
         self._last_cmd_ns: int | None = None
+        self._cmd_ids: set[int] = set()
+        """Commands whose reached state a measurement may show: the last move, and the holds
+        sent after it that keep its state (checked against ``JointState.command_id``)."""
         self._last_fresh_ns: int = 0
         self._fresh: deque[int] = deque(maxlen=21)
         self._holding = False
@@ -270,6 +275,7 @@ class TaskRunner:
         self._controller = self._make_controller(cfg)
         self._last_cmd_q = None
         self._last_cmd_ns = None
+        self._cmd_ids.clear()
         self._last_fresh_ns = now_ns
         self._fresh.clear()
         self._holding = False
@@ -375,10 +381,10 @@ class TaskRunner:
             task.reason = f"constraints stale for {stale:.1f} s; holding the arm still"
             hold = self._hold_command(task)
             js = self.latest_joints
-            after_last = (
-                js is not None and self._last_cmd_ns is not None and js.stamp_ns > self._last_cmd_ns
-            )
-            if not after_last:
+            after_last = js is not None and self._follows_last_command(js, js.stamp_ns)
+            if after_last:
+                self._cmd_ids.add(hold.frame_id)
+            else:
                 # the hold may move the arm away from where the last command left it (the
                 # joints it holds were measured before): the next step needs a frame taken
                 # after the hold. Otherwise it holds the state the last command reached, and a
@@ -386,6 +392,7 @@ class TaskRunner:
                 # hold that comes early (a slow segmenter) costs no step.
                 self._last_cmd_q = hold.q_target.copy() if hold.q_target.size else None
                 self._last_cmd_ns = now_ns if hold.q_target.size else None
+                self._cmd_ids = {hold.frame_id}
             out.commands.append(hold)
             out.statuses.append(self._status(task))
         return out
@@ -458,9 +465,9 @@ class TaskRunner:
             # only a state the robot reached after the task was created: the sim resets its
             # episode for the task, and a frame of the world before that is not this task's
             return stamp > self._active.spec.created_ns
-        since = stamp - self._last_cmd_ns
-        if since <= 0:
+        if not self._follows_last_command(js, stamp):
             return False
+        since = stamp - self._last_cmd_ns
         if not self.config.settle:
             return True
         if (
@@ -473,6 +480,13 @@ class TaskRunner:
         if since >= self.config.min_settle_s * NS and at_rest:
             return True
         return since >= self.config.settle_timeout_s * NS
+
+    def _follows_last_command(self, js: JointState, stamp_ns: int) -> bool:
+        """Whether ``js`` (stamped ``stamp_ns``) measures a state after the last command: by the
+        command the robot says it applied last when it says, and always by the stamp."""
+        if self._last_cmd_ns is None or stamp_ns <= self._last_cmd_ns:
+            return False
+        return js.command_id is None or js.command_id in self._cmd_ids
 
     def _apply(
         self, task: _Task, cmd: Command, js: JointState, now_ns: int, c: Constraints
@@ -567,13 +581,15 @@ class TaskRunner:
     def _command(self, task: _Task, q: np.ndarray, now_ns: int) -> JointCommand:
         self._last_cmd_q = np.asarray(q, float).copy()
         self._last_cmd_ns = now_ns
-        return JointCommand(
+        cmd = JointCommand(
             robot=self.robot,
             frame_id=self._counter(),
             stamp_ns=now_ns,
             q_target=self._last_cmd_q,
             task_id=task.spec.task_id,
         )
+        self._cmd_ids = {cmd.frame_id}
+        return cmd
 
     def _hold_command(self, task: _Task) -> JointCommand:
         js = self.latest_joints

@@ -171,6 +171,8 @@ class SimRobot:
         self.frames: FrameCache[Capture] = FrameCache(cache)
         self.names = {str(o.id): object_label(o) for o in gscene.scene.objects}
         self.run: TaskRun | None = None
+        self.command_id: int | None = None
+        """``frame_id`` of the last command applied (``JointState.command_id``)."""
         g = self.config.geometry
         if gscene.q0 is not None:
             q0 = np.asarray(gscene.q0, dtype=np.float64)
@@ -270,6 +272,7 @@ class SimRobot:
             gripper_opening=float(p.finger_opening()),
             gripper_lowered=bool(p.gripper_lowered),
             grasped=None if held is None else self.names.get(held, held),
+            command_id=self.command_id,
             **self._verdict_fields(),
         )
 
@@ -336,6 +339,12 @@ class SimRobot:
         note: str | None = None
         if self.run is not None and cmd.task_id not in (None, self.run.task_id):
             return f"ignored a command of task {cmd.task_id} (active: {self.run.task_id})"
+        if cmd.q_target.size and not cmd.hold and cmd.gripper == "none":
+            if cmd.q_target.shape != (3,):
+                return f"ignored a command with {cmd.q_target.size} joints (this arm has 3)"
+            if not np.all(np.isfinite(cmd.q_target)):
+                return f"ignored a command with non-finite joint targets {cmd.q_target.tolist()}"
+        self.command_id = cmd.frame_id
         if cmd.gripper != "none":
             note = self._gripper(cmd.gripper)
             self._capture = None
@@ -346,10 +355,6 @@ class SimRobot:
             p.set_joint_targets(p.joint_angles())
             p.step(period)
         elif cmd.q_target.size:
-            if cmd.q_target.shape != (3,):
-                return f"ignored a command with {cmd.q_target.size} joints (this arm has 3)"
-            if not np.all(np.isfinite(cmd.q_target)):
-                return f"ignored a command with non-finite joint targets {cmd.q_target.tolist()}"
             p.set_joint_targets(cmd.q_target)
             p.step(period)
         self._capture = None
