@@ -2,9 +2,10 @@
 processes on this machine (loopback, multicast off), as `promptservo up` runs them.
 
     python bench/pipeline.py [--duration 20] [--checkpoint DIR | --oracle] [--device cpu]
+                             [--robots N] [--json]
 
-A task is sent straight on the bus (no gateway: it is not in the loop) with controller options
-that keep it servoing (a tolerance it cannot reach, no give-up rule), so even a model that
+A task per robot is sent straight on the bus (no gateway: it is not in the loop) with controller
+options that keep it servoing (a tolerance it cannot reach, no give-up rule), so even a model that
 does not find the target closes the loop: the servo holds and steps on every frame. Each step
 is the whole chain: the sim applies a command, renders the eye-in-hand view and publishes it,
 the segmenter segments it, the composer composes it, the servo steps and publishes the next
@@ -13,7 +14,11 @@ command.
 This process subscribes to the same keys as the services (one more client of the router) and
 reports, per step:
 
-* closed-loop rate: joint commands per second within a task, and the step period;
+* closed-loop rate: joint commands per second within a task, per robot and in total, and the
+  step period;
+* the segmenter's forward pass as it timed it itself (``MaskFrame.infer_ms``, once per pass)
+  and how many robots' frames each pass held (``MaskFrame.batch``), and the step period and
+  frame-to-command latency as multiples of it;
 * latency camera frame -> joint command: from the frame's ``stamp_ns`` (when the sim reached
   the state it shows, before rendering it) to the command's arrival here, p50 / p95;
 * per hop, the bus overhead (producer's stamp just before publishing -> decoded here):
@@ -24,13 +29,19 @@ reports, per step:
 
 The model: ``--checkpoint DIR``, else the shipped ``models/tabletop-tiny`` when it exists,
 else a tiny random CLIPUNetr (tabletop-micro backbone) written to a temporary folder; what was
-used is printed. It prints what it measured; it asserts nothing.
+used is printed. It prints what it measured; it asserts nothing. With ``--json`` the last line on
+stdout is one JSON object (``steps_per_s``, ``step_period_p50_ms``, ``frame_to_command_p50_ms``,
+``segmenter_infer_p50_ms``, the ratios, ``hops_p50_ms`` ...; null where nothing was measured).
 """
 
 from __future__ import annotations
 
 import argparse
 import io
+import itertools
+import json
+import math
+import re
 import socket
 import statistics
 import sys
@@ -38,7 +49,9 @@ import tempfile
 import threading
 import time
 from collections import OrderedDict
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -57,7 +70,6 @@ from services.bus.session import BusSettings, open_session  # noqa: E402
 from services.launcher.supervisor import ProcessSpec, Supervisor, port_open  # noqa: E402
 
 PY = sys.executable
-ROBOT = "robot-0"
 KEEP_SERVOING = {
     # a tolerance it cannot reach and no give-up rule: every frame is one more loop step
     "tolerance": 1e-9,
@@ -81,6 +93,15 @@ def pct(values: list[float], q: float) -> float:
         return float("nan")
     v = sorted(values)
     return v[min(len(v) - 1, int(round(q / 100 * (len(v) - 1))))]
+
+
+def finite(obj: Any) -> Any:
+    """``obj`` with every NaN or infinite float as None (JSON has no NaN)."""
+    if isinstance(obj, dict):
+        return {k: finite(v) for k, v in obj.items()}
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
 
 
 def describe(name: str, ms: list[float]) -> str:
@@ -121,11 +142,60 @@ def main() -> None:
     ap.add_argument("--checkpoint", default=None, help="segmenter model folder")
     ap.add_argument("--oracle", action="store_true", help="ground-truth masks, no model")
     ap.add_argument("--device", default="cpu", help="segmenter device (cpu)")
-    ap.add_argument("--scene", default="seed:5", help="sim scene (seed:5)")
+    ap.add_argument("--scene", default="seed:19", help="sim scene; robot i: seed S+i (seed:19)")
+    ap.add_argument("--prompt", default="the yellow banana", help="the tasks' prompt")
     ap.add_argument("--camera-encoding", choices=("raw", "png"), default="raw")
     ap.add_argument("--mask-encoding", choices=("raw", "png"), default="raw")
+    ap.add_argument("--robots", type=int, default=1, help="robots in the sim, one task each (1)")
+    ap.add_argument(
+        "--camera-rate",
+        type=float,
+        default=0.0,
+        metavar="HZ",
+        help="free-running sim: cameras at HZ on the wall clock, the servo with --settle probing "
+        "(0: the lockstep sim; 0)",
+    )
+    ap.add_argument(
+        "--json",
+        action="store_true",
+        help="print one JSON object of the figures on stdout (the text goes to stderr)",
+    )
+    ap.add_argument(
+        "--grasps",
+        type=int,
+        default=0,
+        metavar="N",
+        help="instead of endless servoing: N real grasp tasks, one after another, robot i on "
+        "scene seed S+i with that scene's own prompt; prints how many succeeded on the object "
+        "the prompt meant (0: off)",
+    )
+    ap.add_argument(
+        "--compare",
+        action="store_true",
+        help="run the lockstep sim and the free-running one (--camera-rate, else 30 Hz) one "
+        "after the other in this process, and print both",
+    )
     args = ap.parse_args()
+    if args.robots < 1 or args.grasps < 0:
+        ap.error("--robots must be >= 1 and --grasps >= 0")
 
+    def say(text: str) -> None:
+        print(text, file=sys.stderr if args.json else sys.stdout, flush=True)
+
+    rates = [0.0, args.camera_rate or 30.0] if args.compare else [args.camera_rate]
+    results = []
+    for rate in rates:
+        results.append(measure(args, rate, say))
+        say("")
+    if args.json:
+        out = results[0] if len(results) == 1 else {"lockstep": results[0], "free": results[1]}
+        print(json.dumps(finite(out), allow_nan=False))
+
+
+def measure(args: argparse.Namespace, camera_rate: float, say: Callable[[str], None]) -> dict:
+    """Start the stack (the sim lockstep, or free-running at ``camera_rate``), drive it for
+    ``--duration`` s (or ``--grasps`` tasks), stop it; the figures measured."""
+    robots = [f"robot-{i}" for i in range(max(args.robots, args.grasps))]
     tmp = Path(tempfile.mkdtemp(prefix="promptservo-bench-"))
     seg_args, model_text = model_choice(args, tmp)
     port = free_port()
@@ -154,24 +224,29 @@ def main() -> None:
     sup.start(ProcessSpec("segmenter", [*seg, "--mask-encoding", args.mask_encoding, *bus],
                           ready=live("segmenter")))  # fmt: skip
     sup.start(ProcessSpec("composer", [*m, "services.composer", *bus], ready=live("composer")))
-    sup.start(ProcessSpec("servo", [*m, "services.servo", *bus], ready=live("servo")))
-    sim = [*m, "services.sim", "--scene", args.scene, "--no-video", "--out", str(tmp / "runs")]
+    settle = ["--settle", "probing"] if camera_rate > 0 else []
+    sup.start(ProcessSpec("servo", [*m, "services.servo", *settle, *bus], ready=live("servo")))
+    sim = [*m, "services.sim", "--scene", args.scene, "--no-video", "--out", str(tmp / "runs"),
+           "--robots", str(len(robots)), "--camera-rate", str(camera_rate)]  # fmt: skip
     sup.start(ProcessSpec("sim", [*sim, "--camera-encoding", args.camera_encoding, *bus],
                           ready=live("sim")))  # fmt: skip
     try:
         sup.wait_ready(180)
     except Exception:
-        print(log.getvalue())
+        say(log.getvalue())
         sup.stop()
         raise
 
     rx_cam: OrderedDict[int, tuple[int, int]] = OrderedDict()  # frame id -> (stamp, rx)
     rx_mask: dict[int, tuple[int, int]] = {}  # source frame id -> (mask stamp, rx)
-    cons_queue: list[tuple[int, int, int]] = []  # (source frame id, cons stamp, rx)
+    cons_queue: dict[str, list[tuple[int, int, int]]] = {r: [] for r in robots}
     loop_ms: list[float] = []
+    infer_ms: list[float] = []  # the segmenter's forward pass, as it timed it (one per batch)
+    batches: list[int] = []
     hop = {k: [] for k in ("cam_mask", "mask_cons", "cons_cmd", "bus_mask", "bus_cons",
                            "bus_cmd", "cam_rx")}  # fmt: skip
-    commands: list[tuple[str, int]] = []  # (task id, received)
+    commands: dict[str, list[tuple[str, int]]] = {r: [] for r in robots}  # (task id, rx)
+    seen_batch: OrderedDict[tuple[str, int], None] = OrderedDict()
     lock = threading.Lock()
     stop = threading.Event()
 
@@ -179,7 +254,7 @@ def main() -> None:
         now = time.time_ns()
         with lock:
             rx_cam[f.frame_id] = (f.stamp_ns, now)
-            while len(rx_cam) > 512:
+            while len(rx_cam) > 4096:
                 rx_cam.popitem(last=False)
 
     def on_mask(mk: MaskFrame) -> None:
@@ -189,11 +264,18 @@ def main() -> None:
             hop["bus_mask"].append((now - mk.stamp_ns) / 1e6)
             if mk.source_frame_id in rx_cam:
                 hop["cam_mask"].append((now - rx_cam[mk.source_frame_id][1]) / 1e6)
+            # the masks of one forward pass share the segmenter's stamp: count the pass once
+            if mk.infer_ms is not None and (mk.segmenter, mk.stamp_ns) not in seen_batch:
+                seen_batch[(mk.segmenter, mk.stamp_ns)] = None
+                while len(seen_batch) > 4096:
+                    seen_batch.popitem(last=False)
+                infer_ms.append(mk.infer_ms)
+                batches.append(mk.batch)
 
     def on_cons(c: Constraints) -> None:
         now = time.time_ns()
         with lock:
-            cons_queue.append((c.source_frame_id, c.stamp_ns, now))
+            cons_queue.setdefault(c.robot, []).append((c.source_frame_id, c.stamp_ns, now))
             hop["bus_cons"].append((now - c.stamp_ns) / 1e6)
             if c.source_frame_id in rx_mask:
                 hop["mask_cons"].append((now - rx_mask[c.source_frame_id][1]) / 1e6)
@@ -201,13 +283,14 @@ def main() -> None:
     def on_cmd(cmd: JointCommand) -> None:
         now = time.time_ns()
         with lock:
-            if cmd.gripper != "none" or not cmd.q_target.size:
+            if cmd.gripper != "none" or not cmd.q_target.size or cmd.hold:
                 return
-            commands.append((cmd.task_id or "", now))
+            commands.setdefault(cmd.robot, []).append((cmd.task_id or "", now))
             hop["bus_cmd"].append((now - cmd.stamp_ns) / 1e6)
-            if cons_queue:
-                fid, _, c_rx = cons_queue[-1]
-                cons_queue.clear()
+            queue = cons_queue.setdefault(cmd.robot, [])
+            if queue:
+                fid, _, c_rx = queue[-1]
+                queue.clear()
                 hop["cons_cmd"].append((now - c_rx) / 1e6)
                 if fid in rx_cam:
                     stamp, cam_rx = rx_cam[fid]
@@ -215,65 +298,161 @@ def main() -> None:
                     hop["cam_rx"].append((cam_rx - stamp) / 1e6)
 
     subs = [
-        FifoSubscriber(session, keys.camera_key(ROBOT), CameraFrame),
-        FifoSubscriber(session, keys.mask_key(ROBOT), MaskFrame),
-        FifoSubscriber(session, keys.constraints_key(ROBOT), Constraints),
-        FifoSubscriber(session, keys.command_key(ROBOT), JointCommand),
+        FifoSubscriber(session, keys.all_robots_key("camera"), CameraFrame),
+        FifoSubscriber(session, keys.all_robots_key("mask"), MaskFrame),
+        FifoSubscriber(session, keys.all_robots_key("constraints"), Constraints),
+        FifoSubscriber(session, keys.all_robots_key("command"), JointCommand),
     ]
     for sub, fn in zip(subs, (on_cam, on_mask, on_cons, on_cmd), strict=True):
         sub.run_in_thread(fn, stop=stop)  # type: ignore[arg-type]
-    status = FifoSubscriber(session, keys.status_key(ROBOT), TaskStatus)
+    status = FifoSubscriber(session, keys.all_robots_key("status"), TaskStatus)
 
-    print(f"segmenter: {model_text}; device {args.device}")
-    print(f"scene {args.scene}; camera {args.camera_encoding}, masks {args.mask_encoding}")
+    say(f"segmenter: {model_text}; device {args.device}")
+    clock = f"free-running, {camera_rate:g} Hz" if camera_rate > 0 else "lockstep"
+    say(f"{len(robots)} robot(s) over scene(s) {args.scene}+i; sim {clock}; camera "
+        f"{args.camera_encoding}, masks {args.mask_encoding}")  # fmt: skip
     t_end = time.monotonic() + args.duration
     n_tasks = 0
-    t_first = None
-    while time.monotonic() < t_end:
+    running: dict[str, str] = {}  # robot -> its task id
+
+    def start(robot: str) -> None:
+        nonlocal n_tasks
         n_tasks += 1
         tid = f"bench-{n_tasks}"
+        running[robot] = tid
         publish(session, TaskSpec(
-            robot=ROBOT, frame_id=n_tasks, task_id=tid, prompt="the yellow banana",
-            constraints=("p2p", "par"), grasp=False,
-            options=KEEP_SERVOING,
+            robot=robot, frame_id=n_tasks, task_id=tid, prompt=args.prompt,
+            constraints=("p2p", "par"), grasp=False, options=KEEP_SERVOING,
         ))  # fmt: skip
-        t_first = t_first or time.monotonic()
+
+    reasons: dict[str, int] = {}  # what the servo said while the bench ran, by first words
+
+    def next_status() -> TaskStatus | None:
+        st = status.recv(timeout=0.2)
+        if st is not None:
+            head = f"{st.state}: {re.sub(r'[0-9.]+', 'N', ' '.join(st.reason.split()[:4]))}"
+            reasons[head] = reasons.get(head, 0) + 1
+        return st
+
+    outcomes: list[dict[str, Any]] = []
+    if args.grasps:  # real tasks, one at a time, each robot on its own scene
+        from services.sim.batch import grasp_case
+
+        seed0 = int(args.scene.split(":", 1)[1])
+        for i in range(args.grasps):
+            n_tasks += 1
+            tid, prompt = f"grasp-{n_tasks}", grasp_case(seed0 + i).prompt()
+            publish(session, TaskSpec(
+                robot=robots[i], frame_id=n_tasks, task_id=tid, prompt=prompt,
+                constraints=("p2p", "par"), grasp=True,
+            ))  # fmt: skip
+            end, deadline = None, time.monotonic() + 180
+            while end is None and time.monotonic() < deadline:
+                st = next_status()
+                if st is not None and st.task_id == tid and st.terminal:
+                    end = st
+            outcomes.append({
+                "seed": seed0 + i, "prompt": prompt,
+                "state": end.state if end else "no end within 180 s",
+                "correct": end.correct if end else None, "steps": end.step if end else None,
+                "reason": end.reason if end else "",
+            })  # fmt: skip
+            say(f"  seed {seed0 + i} {prompt!r}: {outcomes[-1]['state']}, correct "
+                f"{outcomes[-1]['correct']}, {outcomes[-1]['steps']} steps")  # fmt: skip
+    else:
+        for r in robots:
+            start(r)
         while time.monotonic() < t_end:
-            st = status.recv(timeout=0.2)
-            if st is not None and st.task_id == tid and st.terminal:
-                break
-        else:
-            publish(session, TaskSpec(robot=ROBOT, frame_id=0, task_id=tid, action="cancel"))
+            st = next_status()
+            if st is not None and st.terminal and running.get(st.robot) == st.task_id:
+                start(st.robot)  # a task ended (it should not, with these options): the next
+        for r, tid in running.items():
+            publish(session, TaskSpec(robot=r, frame_id=0, task_id=tid, action="cancel"))
     time.sleep(0.5)
     stop.set()
     with lock:
-        cmds = list(commands)
+        cmds = {r: list(v) for r, v in commands.items()}
     # the rate within tasks: a task's start (episode reset) and end (plot) are not loop steps
+    per_robot: dict[str, float] = {}
     gaps: list[float] = []
-    for (ta, a), (tb, b) in zip(cmds, cmds[1:], strict=False):
-        if ta == tb:
-            gaps.append((b - a) / 1e9)
-    span = sum(gaps)
-    rate = len(gaps) / span if span > 0 else float("nan")
-    print(f"\nclosed loop: {len(cmds)} joint commands in {n_tasks} task(s), {rate:.1f} steps/s "
-          f"within tasks (step period p50 {1e3 * pct(gaps, 50):.1f} ms, "
-          f"p95 {1e3 * pct(gaps, 95):.1f} ms)")  # fmt: skip
-    print(describe("camera frame -> joint command", loop_ms))
-    print("per hop, receive to receive (bus + the consumer's work):")
-    print(describe("sim state -> camera frame received (render)", hop["cam_rx"]))
-    print(describe("camera -> mask (segmenter inference)", hop["cam_mask"]))
-    print(describe("mask -> constraints (compose)", hop["mask_cons"]))
-    print(describe("constraints -> command (control step)", hop["cons_cmd"]))
-    print("per hop, bus overhead only (producer's stamp before publishing -> decoded here):")
-    print(describe("mask (segmenter -> router -> here)", hop["bus_mask"]))
-    print(describe("constraints (composer -> router -> here)", hop["bus_cons"]))
-    print(describe("command (servo -> router -> here)", hop["bus_cmd"]))
+    for r in robots:
+        mine = [(b - a) / 1e9 for (ta, a), (tb, b) in itertools.pairwise(cmds.get(r, []))
+                if ta == tb]  # fmt: skip
+        gaps += mine
+        per_robot[r] = len(mine) / sum(mine) if mine and sum(mine) > 0 else 0.0
+    total = sum(per_robot.values())
+    n_cmds = sum(len(v) for v in cmds.values())
+    infer_p50 = pct(infer_ms, 50)
+    step_p50 = 1e3 * pct(gaps, 50)
+    loop_p50 = pct(loop_ms, 50)
+    say(f"\nclosed loop: {n_cmds} joint commands in {n_tasks} task(s) on {len(robots)} robot(s), "
+        f"{total:.1f} steps/s in total within tasks "
+        f"({', '.join(f'{r} {v:.1f}' for r, v in per_robot.items())}); step period p50 "
+        f"{step_p50:.1f} ms, p95 {1e3 * pct(gaps, 95):.1f} ms")  # fmt: skip
+    say(describe("camera frame -> joint command", loop_ms))
+    say("  task statuses: " + "; ".join(f"{k} x{v}" for k, v in sorted(reasons.items())))
+    say(describe("segmenter forward pass (timed inside it)", infer_ms))
+    if batches:
+        say(f"  frames per forward pass: mean {statistics.fmean(batches):.2f}, max {max(batches)}")
+    say(f"  step period / forward pass: {step_p50 / infer_p50:.2f}x;  frame -> command / "
+        f"forward pass: {loop_p50 / infer_p50:.2f}x (p50s)")  # fmt: skip
+    say("per hop, receive to receive (bus + the consumer's work):")
+    say(describe("sim state -> camera frame received (render)", hop["cam_rx"]))
+    say(describe("camera -> mask (segmenter inference)", hop["cam_mask"]))
+    say(describe("mask -> constraints (compose)", hop["mask_cons"]))
+    say(describe("constraints -> command (control step)", hop["cons_cmd"]))
+    say("per hop, bus overhead only (producer's stamp before publishing -> decoded here):")
+    say(describe("mask (segmenter -> router -> here)", hop["bus_mask"]))
+    say(describe("constraints (composer -> router -> here)", hop["bus_cons"]))
+    say(describe("command (servo -> router -> here)", hop["bus_cmd"]))
+    names = {
+        "cam_rx": "sim_state_to_camera_rx", "cam_mask": "camera_to_mask",
+        "mask_cons": "mask_to_constraints", "cons_cmd": "constraints_to_command",
+        "bus_mask": "bus_mask", "bus_cons": "bus_constraints", "bus_cmd": "bus_command",
+    }  # fmt: skip
+    result = {
+        "model": model_text,
+        "device": args.device,
+        "robots": len(robots),
+        "sim_clock": f"free-running, cameras at {camera_rate:g} Hz"
+        if camera_rate > 0
+        else "lockstep",
+        "duration_s": args.duration,
+        "commands": n_cmds,
+        "steps_per_s": round(total, 3),
+        "steps_per_s_per_robot": {r: round(v, 3) for r, v in per_robot.items()},
+        "step_period_p50_ms": round(step_p50, 3),
+        "step_period_p95_ms": round(1e3 * pct(gaps, 95), 3),
+        "frame_to_command_p50_ms": round(loop_p50, 3),
+        "frame_to_command_p95_ms": round(pct(loop_ms, 95), 3),
+        "segmenter_infer_p50_ms": round(infer_p50, 3),
+        "segmenter_infer_p95_ms": round(pct(infer_ms, 95), 3),
+        "segmenter_batch_mean": round(statistics.fmean(batches), 3) if batches else None,
+        "step_period_over_infer": round(step_p50 / infer_p50, 3),
+        "frame_to_command_over_infer": round(loop_p50 / infer_p50, 3),
+        "hops_p50_ms": {names[k]: round(pct(v, 50), 3) for k, v in hop.items()},
+        "hops_p95_ms": {names[k]: round(pct(v, 95), 3) for k, v in hop.items()},
+    }
+    if args.grasps:
+        ok = [o for o in outcomes if o["state"] == "succeeded" and o["correct"]]
+        steps = [o["steps"] for o in ok]
+        result["grasps"] = {
+            "n": len(outcomes),
+            "correct_object": len(ok),
+            "any_success": sum(o["state"] == "succeeded" for o in outcomes),
+            "median_steps": statistics.median(steps) if steps else None,
+            "tasks": outcomes,
+        }
+        say(f"grasps: {len(ok)}/{len(outcomes)} on the object the prompt meant, "
+            f"{result['grasps']['any_success']}/{len(outcomes)} any; median steps "
+            f"{result['grasps']['median_steps']}")  # fmt: skip
     for sub in (*subs, status):
         sub.close()
     for w in watchers.values():
         w.close()
     session.close()
     sup.stop()
+    return result
 
 
 if __name__ == "__main__":

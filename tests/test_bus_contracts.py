@@ -101,6 +101,7 @@ def samples() -> dict[str, Message]:
             verdict="failed",
             verdict_reason="wrong_object: closed on mug-1, not banana-2",
             command_id=41,
+            tracks_commands=True,
         ),
         "joints-minimal": JointState(robot="arm-1", frame_id=11, q=np.array([1.0, 2.0])),
         "joints-empty": JointState(robot="arm-1", frame_id=12, q=[]),
@@ -120,6 +121,8 @@ def samples() -> dict[str, Message]:
             segmenter="seg-0",
             latency_ms=12.5,
             task_id="t-1",
+            infer_ms=7.25,
+            batch=3,
         ),
         "mask-raw": MaskFrame(
             robot="arm-1",
@@ -302,7 +305,9 @@ def test_joint_state_verdict_needs_its_task_and_a_known_value() -> None:
     # v2 added task_id / verdict / verdict_reason; v3 referent; v4 command_id
     assert JointState.VERSION == 4
     with pytest.raises(ContractError, match="command_id must be >= 0"):
-        JointState(robot="arm-1", frame_id=1, q=[0.0], command_id=-1)
+        JointState(robot="arm-1", frame_id=1, q=[0.0], command_id=-1, tracks_commands=True)
+    with pytest.raises(ContractError, match="needs tracks_commands"):
+        JointState(robot="arm-1", frame_id=1, q=[0.0], command_id=3)
     with pytest.raises(ContractError, match="command_id must be an integer"):
         JointState(robot="arm-1", frame_id=1, q=[0.0], command_id=1.5)  # type: ignore[arg-type]
     with pytest.raises(ContractError, match="needs the task_id"):
@@ -422,6 +427,34 @@ def test_off_schema_payload_is_refused(
                 latency_ms=float("nan"),
             ),
             "latency_ms must be finite",
+        ),
+        (
+            lambda: MaskFrame(
+                robot="a",
+                frame_id=0,
+                source_frame_id=0,
+                source_stamp_ns=0,
+                prob=prob_map(),
+                prompt="x",
+                segmenter="s",
+                latency_ms=1.0,
+                infer_ms=-1.0,
+            ),  # fmt: skip
+            "infer_ms must be >= 0",
+        ),
+        (
+            lambda: MaskFrame(
+                robot="a",
+                frame_id=0,
+                source_frame_id=0,
+                source_stamp_ns=0,
+                prob=prob_map(),
+                prompt="x",
+                segmenter="s",
+                latency_ms=1.0,
+                batch=0,
+            ),  # fmt: skip
+            "batch must be >= 1",
         ),
         (
             lambda: Constraints(

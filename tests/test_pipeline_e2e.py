@@ -22,18 +22,20 @@ import os
 import signal
 import socket
 import sys
+import threading
 import time
 import urllib.error
 import urllib.request
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 
 from services.bus import keys
-from services.bus.messages import Constraints, MaskFrame
+from services.bus.messages import CameraFrame, Constraints, JointCommand, MaskFrame
 from services.bus.runtime import FifoSubscriber, LivelinessWatcher
 from services.bus.session import BusSettings, open_session
 from services.launcher.demo import DEMO_SCENE
@@ -106,6 +108,8 @@ def start_stack(
     names: list[str],
     timeout: float = 90.0,
     robots: int = 1,
+    sim_args: Sequence[str] = (),
+    servo_args: Sequence[str] = (),
 ) -> Stack:
     port, gport = free_port(), free_port()
     bus = ["--mode", "client", "--connect", f"tcp/127.0.0.1:{port}", "--no-multicast"]
@@ -143,12 +147,22 @@ def start_stack(
     sup.start(
         ProcessSpec(
             "servo",
-            [PY, "-m", "services.servo", "--instance", "servo-0", "--stale-fail", "8", *bus],
+            [
+                PY,
+                "-m",
+                "services.servo",
+                "--instance",
+                "servo-0",
+                "--stale-fail",
+                "8",
+                *servo_args,
+                *bus,
+            ],  # fmt: skip
             ready=live("servo", "servo-0"),
         )
     )  # noqa: E501
     sim = [PY, "-m", "services.sim", "--instance", "sim-0", "--scene", SCENE, "--out", str(tmp)]
-    sim += ["--robots", str(robots)]
+    sim += ["--robots", str(robots), *sim_args]
     sup.start(ProcessSpec("sim", [*sim, "--no-video", *bus], ready=live("sim", "sim-0")))
     (tmp / "api-keys").write_text(f"# test key\n{API_KEY}\n")
     gw = [
@@ -252,6 +266,48 @@ def test_the_bus_runs_what_the_in_process_harness_runs_on_a_few_scenes(oracle_st
         assert (rep["grasped"], rep["correct"]) == (ref.verdict.grasped, ref.correct), rep
         assert task["state"] == ("succeeded" if ref.success else "failed"), task
         assert rep["steps"] == ref.steps, (rep["steps"], ref.steps, prompt, oracle_stack.tail())
+
+
+def test_a_free_running_sim_is_servoed_on_every_new_frame_and_grasps_the_target(
+    tmp_path: Path,
+) -> None:
+    """``sim --camera-rate 30`` (physics on the wall clock, cameras at their own rate) with the
+    servo's ``--settle probing``: the probes wait for the arm, servoing takes the newest frame,
+    and the grasp still ends on the banana, decided by the masks alone."""
+    stack = start_stack(
+        tmp_path, [["--oracle"]], ["seg-free"], sim_args=["--camera-rate", "30"],
+        servo_args=["--settle", "probing"],
+    )  # fmt: skip
+    stamps: list[int] = []  # camera frames' stamps (the frames themselves are not kept)
+    moves: list[int] = []  # joint commands that move the arm
+    stop = threading.Event()
+    cams = FifoSubscriber(stack.session, keys.camera_key("robot-0"), CameraFrame)
+    cmds = FifoSubscriber(stack.session, keys.command_key("robot-0"), JointCommand)
+    cams.run_in_thread(lambda f: stamps.append(f.stamp_ns), stop=stop)  # type: ignore[arg-type]
+    cmds.run_in_thread(
+        lambda c: (
+            moves.append(c.frame_id)  # type: ignore[arg-type]
+            if c.q_target.size and not c.hold and c.gripper == "none"
+            else None
+        ),
+        stop=stop,
+    )
+    try:
+        tid = stack.post(constraints=["p2p", "par"], grasp=True)
+        task = stack.wait_task(tid, 90)
+    finally:
+        stop.set()
+        cams.close()
+        cmds.close()
+        stop_stack(stack)
+    assert task["state"] == "succeeded", f"{task}\n{stack.tail()}"
+    rep = report(stack, tid)
+    assert rep["correct"] is True, rep
+    # the camera kept its own rate, whatever the servo did: frames ~1/30 s apart throughout
+    assert len(moves) > 5 and len(stamps) > len(moves), (len(stamps), len(moves))
+    gaps = np.diff(np.asarray(stamps, dtype=np.int64)) / 1e9
+    assert float(np.median(gaps)) < 0.06, float(np.median(gaps))
+    assert "free-running, cameras at 30 Hz" in stack.log.getvalue()
 
 
 def test_oracle_pipeline_grasps_the_target_through_the_gateway(oracle_stack: Stack) -> None:

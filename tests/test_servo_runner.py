@@ -260,12 +260,15 @@ def test_a_hold_the_robot_applies_after_the_next_command_was_sent_is_not_its_res
 
     def frame(t: int) -> tuple[JointState, Constraints]:
         js, c = observe(plant, t)
-        return js.replace(command_id=applied[-1]), c
+        return js.replace(command_id=applied[-1], tracks_commands=True), c
 
     runner.on_task(spec(), 0)
     js, c = frame(10)
     runner.on_joints(js, 10)
     (probe1,) = runner.on_constraints(c, 20).commands  # probe joint 1 out
+    js, c = frame(25)  # captured after the probe went out, before the robot applied it
+    runner.on_joints(js, 25)
+    assert js.command_id is None and runner.on_constraints(c, 26).commands == []
     plant.q, applied[-1] = probe1.q_target.copy(), probe1.frame_id
     js, c = frame(30)  # the probe's result, on its way through a slow segmenter
     runner.on_joints(js, 30)
@@ -285,6 +288,54 @@ def test_a_hold_the_robot_applies_after_the_next_command_was_sent_is_not_its_res
     runner.on_joints(js, hold_at + 20)
     (probe2,) = runner.on_constraints(c, hold_at + 21).commands
     assert probe2.q_target[1] != back.q_target[1]  # joint 2's probe: the return was measured
+
+
+def test_streaming_probes_wait_for_the_motion_and_servoing_takes_every_newer_frame() -> None:
+    """``settle_probes`` (a robot streaming at its own rate): a probe is measured only once the
+    arm has made the move, even when the robot applied the command late and a frame shows it
+    still at rest; while servoing, every newer frame steps, captured after the last command
+    or not."""
+    cfg = RunnerConfig(settle_probes=True, stale_hold_s=5.0, stale_fail_s=10.0)
+    runner = TaskRunner(ROBOT, itertools.count(1).__next__, cfg)
+    plant = Plant()
+    applied: list[int | None] = [None]
+    ms = 1_000_000
+
+    def frame(t: int, dq: float = 0.0) -> tuple[JointState, Constraints]:
+        js, c = observe(plant, t)
+        js = js.replace(command_id=applied[-1], tracks_commands=True, dq=np.full(3, dq))
+        runner.on_joints(js, t)
+        return js, c
+
+    runner.on_task(spec(), 0)
+    _, c = frame(10 * ms)
+    (probe,) = runner.on_constraints(c, 11 * ms).commands
+    target = probe.q_target.copy()
+    applied.append(probe.frame_id)  # applied 80 ms late; the arm has not started yet
+    _, c = frame(91 * ms)
+    assert runner.on_constraints(c, 92 * ms).commands == []  # at rest, but only just applied
+    plant.q = plant.q + 0.5 * (target - plant.q)  # half way there, moving
+    _, c = frame(124 * ms, dq=0.8)
+    assert runner.on_constraints(c, 125 * ms).commands == []
+    plant.q = target.copy()
+    _, c = frame(157 * ms)
+    (back,) = runner.on_constraints(c, 158 * ms).commands  # there: the probe is measured
+    assert not back.hold
+    # probe out and back for each joint, each measured once the arm is there
+    t, last = 200 * ms, back
+    while runner.status("t1").state == "probing":  # type: ignore[union-attr]
+        plant.q, applied[-1] = last.q_target.copy(), last.frame_id
+        t += 40 * ms
+        _, c = frame(t)
+        (last,) = runner.on_constraints(c, t + ms).commands
+    assert runner.status("t1").state == "servoing"  # type: ignore[union-attr]
+    # servoing: a frame captured before the robot applied the last command still steps
+    t += 33 * ms
+    _, c = frame(t)
+    (step,) = runner.on_constraints(c, t + ms).commands
+    assert step.frame_id != last.frame_id and not step.hold
+    _, c2 = frame(t)  # the same capture again: not newer, no step
+    assert runner.on_constraints(c2.replace(source_stamp_ns=t), t + 2 * ms).commands == []
 
 
 def test_the_robots_grasp_verdict_decides_the_outcome() -> None:

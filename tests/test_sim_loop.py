@@ -158,6 +158,9 @@ def test_sim_show_lists_the_scene_and_draws_it(tmp_path: Path, capsys) -> None:
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert sum(o["in_start_view"] for o in out["objects"]) >= 3
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # a folder-like --out (no picture suffix) is refused with what to type, not an OpenCV error
+    assert sim(["sim", "show", "--scene", f"seed:{SEED}", "--out", str(tmp_path / "pic")]) == 2
+    assert "name a picture file" in capsys.readouterr().out
 
 
 def test_a_checkpoint_segments_the_loop_and_fails_cleanly(tmp_path: Path, capsys) -> None:

@@ -41,6 +41,32 @@ def test_frames_are_stamped_when_their_state_was_reached() -> None:
     assert robot.oracle_mask(2, "the yellow lemon").max() == 255
 
 
+def test_free_running_the_arm_moves_with_the_clock_and_reports_the_command_it_follows() -> None:
+    """``sim --camera-rate``: a command only sets targets; :meth:`SimRobot.advance` moves the
+    arm on the clock. Each state says which command it follows; an idle view is not redrawn."""
+    t = [1_000]
+    robot = SimRobot("robot-0", load_grasp_scene(SCENE), LoopConfig(), video=False,
+                     clock_ns=lambda: t[0])  # fmt: skip
+    js = robot.joint_state(0, robot.state_ns)
+    assert js.tracks_commands and js.command_id is None  # no command applied yet
+    first = robot.capture()
+    t[0] += 10
+    robot.advance(0.05)  # nothing commanded: nothing moves, the render is kept
+    assert robot.capture() is first and robot.state_ns == t[0]
+    q0 = robot.physics.joint_angles()
+    robot.apply(JointCommand(robot="robot-0", frame_id=7, q_target=q0 + [0.1, 0.0, 0.0]),
+                advance=False)  # fmt: skip
+    assert np.allclose(robot.physics.joint_angles(), q0)  # no physics in apply
+    assert robot.joint_state(1, t[0]).command_id == 7
+    moved = []
+    for _ in range(20):  # 0.4 s: the joint servo (kp 10/s) closes most of the gap
+        t[0] += 20_000_000
+        robot.advance(0.02)
+        moved.append(float(robot.physics.joint_angles()[0] - q0[0]))
+    assert 0 < moved[0] < moved[5] < moved[-1] and 0.08 < moved[-1] <= 0.1 + 1e-6
+    assert robot.capture() is not first and robot.state_ns == t[0]
+
+
 def test_a_non_finite_or_malformed_command_is_refused_not_applied() -> None:
     from services.bus.messages import ContractError
 

@@ -140,8 +140,9 @@ class JointState(Message):
     assuming success. Robots that cannot judge leave ``verdict`` as None. Version 3 adds
     ``referent``: the object the task's prompt refers to, for a robot whose world can tell (the
     simulator's description grammar); None elsewhere. It is only reported, never servoed on.
-    Version 4 adds ``command_id``: the ``frame_id`` of the last :class:`JointCommand` the robot
-    applied, so the servo knows which command a measurement follows. Send times and state
+    Version 4 adds ``command_id`` and ``tracks_commands``: the ``frame_id`` of the last
+    :class:`JointCommand` the robot applied, so the servo knows which command a measurement
+    follows. Send times and state
     stamps cannot tell: a hold the robot applies late is stamped after a newer command was sent.
     """
 
@@ -170,8 +171,10 @@ class JointState(Message):
     referent: str | None = None
     """Id of the object the task's prompt refers to, when the robot's world can tell."""
     command_id: int | None = None
-    """``frame_id`` of the last command applied; None before any, or from a robot that does
-    not say (the servo then orders measurements by stamp alone)."""
+    """``frame_id`` of the last command applied; None before any (or when not tracked)."""
+    tracks_commands: bool = False
+    """The robot reports ``command_id``. False (a robot that does not say): the servo orders
+    measurements by their stamps alone."""
 
     def _validate(self) -> None:
         if self.dq is not None and self.dq.shape != self.q.shape:
@@ -182,6 +185,9 @@ class JointState(Message):
         self._set("referent", _str(self.referent, "JointState.referent", optional=True))
         self._set("task_id", _str(self.task_id, "JointState.task_id", optional=True))
         self._set("command_id", _int(self.command_id, "JointState.command_id", optional=True))
+        self._set("tracks_commands", _bool(self.tracks_commands, "JointState.tracks_commands"))
+        if self.command_id is not None and not self.tracks_commands:
+            raise ContractError("JointState.command_id needs tracks_commands=true")
         self._set("verdict_reason", _str(self.verdict_reason, "JointState.verdict_reason"))
         if self.verdict not in (None, "succeeded", "failed"):
             raise ContractError(
@@ -216,10 +222,15 @@ class JointCommand(Message):
 
 @_message
 class MaskFrame(Message):
-    """The segmenter's probability map for one camera frame (probability x 255, uint8 HxW)."""
+    """The segmenter's probability map for one camera frame (probability x 255, uint8 HxW).
+
+    Version 2 adds ``infer_ms`` and ``batch``: the forward pass that made the mask, as the
+    segmenter timed it, and how many frames (robots) it segmented at once, so that a
+    consumer can tell inference from queueing and the bus in ``latency_ms``.
+    """
 
     TYPE: ClassVar[str] = "mask"
-    VERSION: ClassVar[int] = 1
+    VERSION: ClassVar[int] = 2
     ARRAYS: ClassVar[Mapping[str, ArraySpec]] = {"prob": ArraySpec(_U1, (2,), image=True)}
 
     source_frame_id: int
@@ -232,9 +243,17 @@ class MaskFrame(Message):
     """Camera capture to mask ready, as the segmenter measured it."""
     task_id: str | None = None
     encoding: ImageEncoding = "png"
+    infer_ms: float | None = None
+    """The forward pass (model or oracle) that made this mask, in ms; None when not timed."""
+    batch: int = 1
+    """Frames segmented in that forward pass."""
 
     def _validate(self) -> None:
         self._set("source_frame_id", _int(self.source_frame_id, "MaskFrame.source_frame_id"))
+        self._set("infer_ms", _real(self.infer_ms, "MaskFrame.infer_ms", optional=True))
+        if self.infer_ms is not None and self.infer_ms < 0:
+            raise ContractError(f"MaskFrame.infer_ms must be >= 0, got {self.infer_ms}")
+        self._set("batch", _int(self.batch, "MaskFrame.batch", minimum=1))
         self._set("source_stamp_ns", _int(self.source_stamp_ns, "MaskFrame.source_stamp_ns"))
         self._set("prompt", _str(self.prompt, "MaskFrame.prompt"))
         self._set("segmenter", _ident(self.segmenter, "segmenter instance id"))

@@ -80,6 +80,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="debug: the segmenter asks the sim for ground-truth masks instead of the model",
     )
     p.add_argument("--rate", type=float, default=10.0, help="sim camera/joint rate in Hz (10)")
+    p.add_argument(
+        "--camera-rate",
+        type=float,
+        default=0.0,
+        metavar="HZ",
+        help="free-running sim: physics on the wall clock, cameras at HZ, and the servo settles "
+        "only its probes and servos on every new frame (0: lockstep, one frame per command; 0)",
+    )
     p.add_argument("--no-gateway", action="store_true", help="do not start the gateway (bus only)")
     p.add_argument(
         "--gateway-log-level",
@@ -235,10 +243,11 @@ def build_specs(
             ready=probe("composer", "composer-0"),
         )
     )
+    settle = ["--settle", "probing"] if args.camera_rate > 0 else []
     specs.append(
         ProcessSpec(
             "servo",
-            [*m, "services.servo", "--instance", "servo-0", *flags("servo")],
+            [*m, "services.servo", "--instance", "servo-0", *settle, *flags("servo")],
             ready=probe("servo", "servo-0"),
         )
     )
@@ -256,6 +265,8 @@ def build_specs(
                 args.scene,
                 "--rate",
                 str(args.rate),
+                "--camera-rate",
+                str(args.camera_rate),
                 "--out",
                 str(Path(args.out)),
                 *flags("sim"),

@@ -26,8 +26,11 @@ def mask_frame(
     done_ns: int,
     task_id: str | None,
     encoding: str = "png",
+    infer_ms: float | None = None,
+    batch: int = 1,
 ) -> MaskFrame:
-    """The mask of ``frame`` for ``prompt``; ``done_ns`` is when the forward pass ended."""
+    """The mask of ``frame`` for ``prompt``; ``done_ns`` is when the forward pass ended,
+    ``infer_ms`` how long it took and ``batch`` how many frames it held."""
     return MaskFrame(
         robot=frame.robot,
         frame_id=frame_id,
@@ -40,4 +43,6 @@ def mask_frame(
         latency_ms=max(0.0, (done_ns - frame.stamp_ns) / 1e6),
         task_id=task_id,
         encoding=encoding,  # type: ignore[arg-type]
+        infer_ms=infer_ms,
+        batch=batch,
     )

@@ -463,7 +463,8 @@ def run(args: argparse.Namespace, stop: ShutdownFlag | threading.Event) -> int:
                 log.warning("segmentation of %d frames failed: %s", len(frames), exc)
                 stop.wait(0.1)
                 continue
-            metrics.seconds.observe(time.perf_counter() - t0)
+            infer_s = time.perf_counter() - t0
+            metrics.seconds.observe(infer_s)
             done_ns = time.time_ns()
             for frame, prompt, tid, prob in zip(frames, prompts, tids, probs, strict=True):
                 pub = pubs.get(frame.robot)
@@ -480,6 +481,8 @@ def run(args: argparse.Namespace, stop: ShutdownFlag | threading.Event) -> int:
                             done_ns=done_ns,
                             task_id=tid,
                             encoding=args.mask_encoding,
+                            infer_ms=infer_s * 1e3,
+                            batch=len(frames),
                         )
                     )
                 segmented += 1

@@ -93,10 +93,18 @@ class RunnerConfig:
     """Wait, after each command, for a frame showing the arm settled (for robots that stream
     at their own rate). Off, the first frame captured after the command counts: right for the
     sim, which publishes the frame that shows where each command left the arm."""
+    settle_probes: bool = False
+    """For a robot streaming at its own rate: the settle test while probing (a probe must
+    measure the whole motion it commanded), and while servoing every frame newer than the last
+    one used steps the controller, captured after the last command or not (a Broyden step needs
+    only a pair of frames, each with its own joint angles): the loop runs at the pipeline's rate,
+    not at command, wait, measure."""
     settle_tol: float = 2e-3
     """With ``settle``: a frame counts once every joint is this close to the command..."""
     rest_rate: float = 2e-2
-    """...or, ``min_settle_s`` after the command, once every joint moves slower than this."""
+    """...or, ``min_settle_s`` after the command (after the robot applied it, for a robot that
+    reports ``command_id``: one that applied it late is not moving yet), once every joint moves
+    slower than this."""
     min_settle_s: float = 0.05
     settle_timeout_s: float = 3.0
     """With ``settle``: after this, any newer frame counts (the arm may be blocked)."""
@@ -108,7 +116,7 @@ class RunnerConfig:
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
-            if f.name == "settle":
+            if f.name in ("settle", "settle_probes"):
                 continue
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 raise ValueError(f"RunnerConfig.{f.name} must be positive and finite, got {v!r}")
@@ -209,6 +217,11 @@ class TaskRunner:
         self._last_cmd_q: np.ndarray | None = None
         self._last_cmd_ns: int | None = None
         self._cmd_ids: set[int] = set()
+        self._applied_ns: int | None = None
+        """First stamp at which the robot reported the last command applied: the settle test's
+        clock starts there (a command applied late must not look settled at once)."""
+        self._used_stamp_ns: int | None = None
+        """Stamp of the frame the last controller step used (streaming: only newer ones)."""
         """Commands whose reached state a measurement may show: the last move, and the holds
         sent after it that keep its state (checked against ``JointState.command_id``)."""
         self._last_fresh_ns: int = 0
@@ -275,7 +288,9 @@ class TaskRunner:
         self._controller = self._make_controller(cfg)
         self._last_cmd_q = None
         self._last_cmd_ns = None
+        self._used_stamp_ns = None
         self._cmd_ids.clear()
+        self._applied_ns = None
         self._last_fresh_ns = now_ns
         self._fresh.clear()
         self._holding = False
@@ -286,6 +301,14 @@ class TaskRunner:
     def on_joints(self, js: JointState, now_ns: int) -> Outputs:
         """A joint state: kept for matching, and it drives the grasp sequence."""
         self._joints.append(js)
+        if (
+            js.tracks_commands
+            and js.command_id in self._cmd_ids
+            and self._last_cmd_ns is not None
+            and js.stamp_ns > self._last_cmd_ns
+            and (self._applied_ns is None or js.stamp_ns < self._applied_ns)
+        ):
+            self._applied_ns = js.stamp_ns  # the robot applied the last command by then
         task = self._active
         if task is not None and js.task_id == task.spec.task_id and js.referent is not None:
             task.referent = js.referent
@@ -307,6 +330,7 @@ class TaskRunner:
         js = self._joints_for(c)
         if js is None or not self._counts(c, js):
             return Outputs()
+        self._used_stamp_ns = c.source_stamp_ns if c.source_stamp_ns is not None else js.stamp_ns
         out = Outputs()
         if self._holding:
             self._holding = False
@@ -393,6 +417,7 @@ class TaskRunner:
                 self._last_cmd_q = hold.q_target.copy() if hold.q_target.size else None
                 self._last_cmd_ns = now_ns if hold.q_target.size else None
                 self._cmd_ids = {hold.frame_id}
+                self._applied_ns = None
             out.commands.append(hold)
             out.statuses.append(self._status(task))
         return out
@@ -465,10 +490,19 @@ class TaskRunner:
             # only a state the robot reached after the task was created: the sim resets its
             # episode for the task, and a frame of the world before that is not this task's
             return stamp > self._active.spec.created_ns
+        probing = self._active is not None and self._active.state == "probing"
+        if self.config.settle_probes and not probing:
+            # streaming, servoing: the newest frame steps, whatever command it follows; its
+            # constraints and angles belong together, which is all a Broyden step needs
+            return self._used_stamp_ns is None or stamp > self._used_stamp_ns
         if not self._follows_last_command(js, stamp):
             return False
-        since = stamp - self._last_cmd_ns
-        if not self.config.settle:
+        if js.tracks_commands and (self._applied_ns is None or stamp < self._applied_ns):
+            self._applied_ns = stamp
+        start = self._applied_ns if js.tracks_commands else self._last_cmd_ns
+        assert start is not None
+        since = stamp - start
+        if not (self.config.settle or (self.config.settle_probes and probing)):
             return True
         if (
             self._last_cmd_q.size
@@ -483,10 +517,10 @@ class TaskRunner:
 
     def _follows_last_command(self, js: JointState, stamp_ns: int) -> bool:
         """Whether ``js`` (stamped ``stamp_ns``) measures a state after the last command: by the
-        command the robot says it applied last when it says, and always by the stamp."""
+        command the robot says it applied last when it tracks them, and always by the stamp."""
         if self._last_cmd_ns is None or stamp_ns <= self._last_cmd_ns:
             return False
-        return js.command_id is None or js.command_id in self._cmd_ids
+        return not js.tracks_commands or js.command_id in self._cmd_ids
 
     def _apply(
         self, task: _Task, cmd: Command, js: JointState, now_ns: int, c: Constraints
@@ -589,6 +623,7 @@ class TaskRunner:
             task_id=task.spec.task_id,
         )
         self._cmd_ids = {cmd.frame_id}
+        self._applied_ns = None
         return cmd
 
     def _hold_command(self, task: _Task) -> JointCommand:

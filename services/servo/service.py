@@ -140,8 +140,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--settle",
-        action="store_true",
-        help="step only on frames showing the arm settled (robots streaming at their own rate)",
+        nargs="?",
+        choices=("off", "probing", "always"),
+        const="always",
+        default="off",
+        help="for robots streaming at their own rate (`sim --camera-rate`): step only on frames "
+        "showing the arm settled, always, or only while probing (a probe measures the whole "
+        "motion it commanded; servoing then steps on every new frame); off: the first frame "
+        "after each command counts, right for the lockstep sim (off; --settle alone: always)",
     )
 
     parser.add_argument(
@@ -332,7 +338,8 @@ def run(args: argparse.Namespace, stop: ShutdownFlag | threading.Event) -> int:
         hold_factor=args.hold_factor,
         stale_fail_s=args.stale_fail,
         gripper_timeout_s=args.gripper_timeout,
-        settle=args.settle,
+        settle=args.settle == "always",
+        settle_probes=args.settle == "probing",
         vanished_fail_s=args.vanished_fail,
     )
     controller = ControllerConfig(max_steps=args.max_steps)

@@ -251,6 +251,8 @@ def run_show_command(args: argparse.Namespace) -> int:
         for o in gscene.scene.objects
     ]
     out: dict[str, Any] = {"scene": gscene.source, "q0": list(robot.q0), "objects": objects}
+    if args.out and Path(args.out).suffix.lower() not in (".png", ".jpg", ".jpeg"):
+        raise CliError(f"--out {args.out}: name a picture file, e.g. {args.out}.png (png or jpg)")
     if args.out:
         import cv2  # noqa: PLC0415
 

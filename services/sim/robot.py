@@ -189,6 +189,8 @@ class SimRobot:
         self.physics = build_physics(self.scene, np.asarray(self.q0), self.config.geometry)
         self._noise = _rng_for(self.gscene.seed, 2) if self.config.noise_sigma > 0 else None
         self._capture: Capture | None = None
+        self._moved_sig = self._pose_signature()
+        self._resting = False
         self.state_ns = self.clock_ns()
         """When the robot reached the state it is in (``stamp_ns`` of the frames showing it)."""
 
@@ -273,6 +275,7 @@ class SimRobot:
             gripper_lowered=bool(p.gripper_lowered),
             grasped=None if held is None else self.names.get(held, held),
             command_id=self.command_id,
+            tracks_commands=True,
             **self._verdict_fields(),
         )
 
@@ -332,8 +335,35 @@ class SimRobot:
 
     # ------------------------------------------------------------------ acting
 
-    def apply(self, cmd: JointCommand) -> str | None:
-        """Execute one command; returns a line worth logging (gripper actions, refusals)."""
+    def advance(self, dt: float) -> None:
+        """Free-running: ``dt`` seconds of physics toward the targets the commands set.
+
+        Every frame after it is a new measurement (``state_ns`` is now), but the view is
+        rendered again only when something in it moved: an idle robot costs no renders."""
+        if dt <= 0:
+            return
+        self.state_ns = self.clock_ns()
+        if self.run is None and self._resting:
+            return  # idle and nothing moving: no physics to run until a command comes
+        self.physics.step(dt)
+        sig, last = self._pose_signature(), self._moved_sig
+        moved = last.shape != sig.shape or float(np.max(np.abs(sig - last))) > 1e-7
+        self._resting = not moved
+        if moved:
+            self._moved_sig = sig
+            self._capture = None
+
+    def _pose_signature(self) -> np.ndarray:
+        """What the view depends on: joints, fingers, objects (to tell if anything moved)."""
+        p = self.physics
+        poses = [p.object_pose(i) for i in p.object_ids]
+        return np.concatenate([p.joint_angles(), [p.finger_opening()], *poses])
+
+    def apply(self, cmd: JointCommand, advance: bool = True) -> str | None:
+        """Execute one command; returns a line worth logging (gripper actions, refusals).
+
+        ``advance``: lockstep, one ``control_period`` of physics follows each joint command;
+        free-running (False), the command only sets the targets :meth:`advance` moves to."""
         p = self.physics
         period = self.config.control_period
         note: str | None = None
@@ -345,6 +375,7 @@ class SimRobot:
             if not np.all(np.isfinite(cmd.q_target)):
                 return f"ignored a command with non-finite joint targets {cmd.q_target.tolist()}"
         self.command_id = cmd.frame_id
+        self._resting = False
         if cmd.gripper != "none":
             note = self._gripper(cmd.gripper)
             self._capture = None
@@ -353,9 +384,9 @@ class SimRobot:
             return note
         if cmd.hold:
             p.set_joint_targets(p.joint_angles())
-            p.step(period)
         elif cmd.q_target.size:
             p.set_joint_targets(cmd.q_target)
+        if advance and (cmd.hold or cmd.q_target.size):
             p.step(period)
         self._capture = None
         self.state_ns = self.clock_ns()

@@ -3,10 +3,16 @@
 
 Bus wiring:
 
-* publishes ``promptservo/robots/<robot>/joints`` at ``--rate`` and ``.../camera`` at ``--rate``
-  while the robot has no task or no command came for ``--keepalive`` seconds; during a task a
-  frame (and joint state, same ``frame_id``) is published right after each applied command, so
-  the pipeline runs in lockstep with the physics as the in-process loop does;
+* lockstep (the default): publishes ``promptservo/robots/<robot>/joints`` at ``--rate`` and
+  ``.../camera`` at ``--rate`` while the robot has no task or no command came for
+  ``--keepalive`` seconds; during a task a frame (and joint state, same ``frame_id``) is
+  published right after each applied command, which advances the physics one
+  ``--control-period``, so the pipeline runs in lockstep with the physics as the in-process
+  loop does;
+* free-running (``--camera-rate HZ``): the physics follows the wall clock, a command only
+  sets the joint targets it moves to, and every robot's camera frame and joint state go out at
+  HZ whatever the servo does, as a real robot's camera would; each stage takes the newest
+  input, and the servo pairs a frame's constraints with that frame's joint state;
 * subscribes ``.../command`` (FIFO: every command applied, in order), ``.../task`` (each task
   starts an episode; see :mod:`services.sim.robot`), ``.../status`` (the servo's verdict ends
   the recording), ``.../constraints`` (video frames and the error plot: what the servo
@@ -143,6 +149,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="during a task, re-publish the camera when no command came for this long (1 s)",
     )
     parser.add_argument(
+        "--camera-rate",
+        type=float,
+        default=0.0,
+        metavar="HZ",
+        help="free-running: the physics runs on the wall clock, commands take effect when they "
+        "arrive and every robot's camera (with its joint state) publishes at HZ whatever the "
+        "servo does, as a real robot's would. 0: lockstep, one --control-period of physics and "
+        "one frame per command, as `sim run` does (0)",
+    )
+    parser.add_argument(
         "--control-period",
         type=float,
         default=0.3,
@@ -194,6 +210,9 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
         raise SystemExit("sim: --robots must be >= 1")
     if args.rate <= 0:
         raise SystemExit("sim: --rate must be > 0 Hz")
+    if not 0 <= args.camera_rate <= 240:
+        raise SystemExit("sim: --camera-rate must be in [0, 240] Hz (0: lockstep)")
+    free = args.camera_rate > 0
     settings = BusSettings.from_args(args)
     instance = args.instance or default_instance_id(SERVICE)
     obs = ObservabilitySettings.from_args(args)
@@ -257,7 +276,12 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
             SERVICE,
             instance,
             robots=tuple(robots),
-            details={"scene": args.scene, "out": str(out)},
+            details={
+                "scene": args.scene,
+                "out": str(out),
+                "clock": "wall" if free else "lockstep",
+                "camera_rate_hz": args.camera_rate if free else None,
+            },
             # the servo clamps its commands to these, as the in-process loop does
             joint_limits={
                 rid: (
@@ -269,8 +293,10 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
         ),
     )
     token = declare_liveliness(session, SERVICE, instance)
-    log.info("sim %s up with %s (%s)", instance, ", ".join(robots), settings.describe())
-    period_ns = int(1e9 / args.rate)
+    clock = f"free-running, cameras at {args.camera_rate:g} Hz" if free else "lockstep"
+    log.info("sim %s up with %s, %s (%s)", instance, ", ".join(robots), clock, settings.describe())
+    period_ns = int(1e9 / (args.camera_rate if free else args.rate))
+    wall_last = time.monotonic()
     keepalive_ns = int(args.keepalive * 1e9)
     next_due = dict.fromkeys(robots, 0)
     last_cmd: dict[str, int] = dict.fromkeys(robots, 0)
@@ -319,6 +345,12 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
         exporter = start_metrics(metrics.base, obs)
         while not stop.is_set():
             busy = False
+            if free:  # the physics follows the wall clock (a stall of the loop: at most 0.1 s)
+                wall_now = time.monotonic()
+                dt, wall_last = min(wall_now - wall_last, 0.1), wall_now
+                with lock:
+                    for robot in robots.values():
+                        robot.advance(dt)
             while (spec := tasks.try_recv()) is not None:
                 busy = True
                 robot = robots.get(spec.robot)
@@ -360,13 +392,14 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
                 note = None
                 with failures.guard("command", f"command {cmd.frame_id} of {cmd.robot}"), lock:
                     sim_t0, wall_t0 = robot.physics.time, time.perf_counter()
-                    note = robot.apply(cmd)
+                    note = robot.apply(cmd, advance=not free)
                     sim_s = robot.physics.time - sim_t0
                     metrics.on_command(cmd, sim_s, time.perf_counter() - wall_t0)
                 if note:
                     log.info("%s: %s", cmd.robot, note, extra=log_ids(cmd.robot, cmd.task_id))
                 last_cmd[cmd.robot] = time.time_ns()
-                moved[cmd.robot] = None
+                if not free:  # free-running, the camera keeps its own rate
+                    moved[cmd.robot] = None
             for rid in moved:
                 with failures.guard("camera", f"frame of {rid}"):
                     publish(rid, camera=True)
@@ -419,7 +452,7 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
                 if now < next_due[rid]:
                     continue
                 next_due[rid] = now + period_ns
-                idle = robot.run is None or now - last_cmd[rid] > keepalive_ns
+                idle = free or robot.run is None or now - last_cmd[rid] > keepalive_ns
                 with failures.guard("camera", f"frame of {rid}"):
                     publish(rid, camera=idle)
             if not busy:
