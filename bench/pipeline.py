@@ -146,7 +146,13 @@ def main() -> None:
     ap.add_argument("--prompt", default="the yellow banana", help="the tasks' prompt")
     ap.add_argument("--camera-encoding", choices=("raw", "png"), default="raw")
     ap.add_argument("--mask-encoding", choices=("raw", "png"), default="raw")
-    ap.add_argument("--robots", type=int, default=1, help="robots in the sim, one task each (1)")
+    ap.add_argument(
+        "--robots",
+        default="1",
+        metavar="N[,M...]",
+        help="robots in the sim, one task each; several counts (1,4) run one after the other, "
+        "with each run's total throughput as a multiple of the first's (1)",
+    )
     ap.add_argument(
         "--camera-rate",
         type=float,
@@ -176,26 +182,38 @@ def main() -> None:
         "after the other in this process, and print both",
     )
     args = ap.parse_args()
-    if args.robots < 1 or args.grasps < 0:
+    try:
+        counts = [int(v) for v in str(args.robots).split(",")]
+    except ValueError:
+        ap.error(f"--robots takes robot counts separated by commas, got {args.robots!r}")
+    if min(counts) < 1 or args.grasps < 0:
         ap.error("--robots must be >= 1 and --grasps >= 0")
 
     def say(text: str) -> None:
         print(text, file=sys.stderr if args.json else sys.stdout, flush=True)
 
     rates = [0.0, args.camera_rate or 30.0] if args.compare else [args.camera_rate]
-    results = []
+    runs: dict[str, dict[str, Any]] = {}
     for rate in rates:
-        results.append(measure(args, rate, say))
-        say("")
+        first: float | None = None
+        for n in counts:
+            res = measure(args, rate, n, say)
+            first = res["steps_per_s"] if first is None else first
+            res["throughput_vs_first"] = res["steps_per_s"] / first if first else None
+            runs[f"{'free' if rate > 0 else 'lockstep'}-{n}"] = res
+            say(f"  total throughput {res['throughput_vs_first']:.2f}x the first run's of this "
+                f"clock\n" if len(counts) > 1 and res["throughput_vs_first"] else "")  # fmt: skip
     if args.json:
-        out = results[0] if len(results) == 1 else {"lockstep": results[0], "free": results[1]}
+        out = next(iter(runs.values())) if len(runs) == 1 else runs
         print(json.dumps(finite(out), allow_nan=False))
 
 
-def measure(args: argparse.Namespace, camera_rate: float, say: Callable[[str], None]) -> dict:
-    """Start the stack (the sim lockstep, or free-running at ``camera_rate``), drive it for
-    ``--duration`` s (or ``--grasps`` tasks), stop it; the figures measured."""
-    robots = [f"robot-{i}" for i in range(max(args.robots, args.grasps))]
+def measure(
+    args: argparse.Namespace, camera_rate: float, n_robots: int, say: Callable[[str], None]
+) -> dict[str, Any]:
+    """Start the stack (the sim lockstep, or free-running at ``camera_rate``) with ``n_robots``,
+    drive it for ``--duration`` s (or ``--grasps`` tasks), stop it; the figures measured."""
+    robots = [f"robot-{i}" for i in range(max(n_robots, args.grasps))]
     tmp = Path(tempfile.mkdtemp(prefix="promptservo-bench-"))
     seg_args, model_text = model_choice(args, tmp)
     port = free_port()
@@ -380,7 +398,8 @@ def measure(args: argparse.Namespace, camera_rate: float, say: Callable[[str], N
                 if ta == tb]  # fmt: skip
         gaps += mine
         per_robot[r] = len(mine) / sum(mine) if mine and sum(mine) > 0 else 0.0
-    total = sum(per_robot.values())
+    # concurrent tasks add up; --grasps runs one task at a time, so its rate is the pooled one
+    total = sum(per_robot.values()) if not args.grasps else len(gaps) / max(sum(gaps), 1e-9)
     n_cmds = sum(len(v) for v in cmds.values())
     infer_p50 = pct(infer_ms, 50)
     step_p50 = 1e3 * pct(gaps, 50)

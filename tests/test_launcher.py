@@ -74,6 +74,22 @@ def test_a_task_started_before_the_last_ones_end_is_read_still_gets_segmented() 
     assert table.robots == []
 
 
+def test_a_segmenter_that_missed_a_tasks_end_follows_the_servo_to_the_next_task() -> None:
+    """The compose-test's router-restart failure: a segmenter cut off from the network while
+    task a ended kept segmenting a (masks the servo drops), and the next task got none."""
+    table = ActiveTasks()
+    table.on_task(spec("r1", "a"))
+    table.on_task(spec("r1", "b"))  # a's terminal status never arrived here
+    table.on_status(TaskStatus(robot="r1", frame_id=5, task_id="b", state="queued"))
+    assert table.get("r1").task_id == "b"  # type: ignore[union-attr]
+    table.on_task(spec("r1", "a"))  # a late re-send of a does not bring it back
+    table.on_status(TaskStatus(robot="r1", frame_id=6, task_id="b", state="servoing"))
+    assert table.get("r1").task_id == "b"  # type: ignore[union-attr]
+    # a live status of a task never seen here: the old one is over, nothing to segment
+    table.on_status(TaskStatus(robot="r1", frame_id=7, task_id="zz", state="probing"))
+    assert table.get("r1") is None
+
+
 def test_robots_are_split_among_live_segmenters_and_move_when_one_dies() -> None:
     robots = [f"robot-{i}" for i in range(24)]
     live = frozenset({"seg-a", "seg-b", "seg-c"})

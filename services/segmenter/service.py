@@ -106,7 +106,9 @@ class ActiveTasks:
     A task that arrives for a robot whose task has not ended here yet waits behind it: the
     last task's end (its terminal status) and the next task's start travel on different keys,
     so the start may be read first, and a robot runs one task at a time (the servo refuses a
-    second; its refusal ends the waiting one here too).
+    second; its refusal ends the waiting one here too). A live status of another task on the
+    robot ends the active one: its end was missed (a segmenter cut off from the bus meanwhile),
+    and segmenting it on would feed the servo masks of a task it no longer runs.
 
     Thread-safe: the service thread updates it, the info responder reads :meth:`snapshot`.
     """
@@ -174,6 +176,14 @@ class ActiveTasks:
     def on_status(self, status: TaskStatus) -> None:
         if status.terminal:
             self._forget(status.task_id)
+            return
+        with self._lock:
+            act = self._active.get(status.robot)
+            if act is not None and act.task_id != status.task_id:
+                # only the servo publishes statuses and it runs one task per robot at a time: a
+                # live status of another task means this one ended while its end did not reach
+                # here (this segmenter was cut off), so the next task starts here now
+                self._forget_locked(act.task_id)
 
     def get(self, robot: str) -> Active | None:
         with self._lock:
