@@ -200,7 +200,7 @@ def main() -> None:
             res = measure(args, rate, n, say)
             first = res["steps_per_s"] if first is None else first
             res["throughput_vs_first"] = res["steps_per_s"] / first if first else None
-            runs[f"{'free' if rate > 0 else 'lockstep'}-{n}"] = res
+            runs[f"{'free' if rate > 0 else 'lockstep'}-{res['robots']}"] = res
             say(f"  total throughput {res['throughput_vs_first']:.2f}x the first run's of this "
                 f"clock\n" if len(counts) > 1 and res["throughput_vs_first"] else "")  # fmt: skip
     if args.json:

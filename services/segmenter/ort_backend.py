@@ -141,6 +141,12 @@ class OrtForward:
         opts = ort.SessionOptions()
         opts.intra_op_num_threads = max(1, threads)
         opts.inter_op_num_threads = 1
+        # Idle worker threads sleep instead of spinning (PROMPTSERVO_ORT_SPIN=1 spins): on a
+        # CPU shared with the sim, composer and servo, spinning threads took cycles from them
+        # and from each other: in bench/pipeline.py the forward pass took 64 -> 47 ms (p50)
+        # and the loop ran 8.4 -> 10.8 steps/s with spinning off (docs/benchmarks.md).
+        if os.environ.get("PROMPTSERVO_ORT_SPIN", "0") != "1":
+            opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
         opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         opts.log_severity_level = 3  # warnings about unused initialisers are noise here
         self.session = ort.InferenceSession(data, opts, providers=["CPUExecutionProvider"])

@@ -10,9 +10,10 @@ Bus wiring:
   ``--control-period``, so the pipeline runs in lockstep with the physics as the in-process
   loop does;
 * free-running (``--camera-rate HZ``): the physics follows the wall clock, a command only
-  sets the joint targets it moves to, and every robot's camera frame and joint state go out at
-  HZ whatever the servo does, as a real robot's camera would; each stage takes the newest
-  input, and the servo pairs a frame's constraints with that frame's joint state;
+  sets the joint targets it moves to, and the camera frame and joint state of every robot with
+  a task go out at HZ whatever the servo does, as a real robot's camera would (robots without
+  a task at ``--rate``); each stage takes the newest input, and the servo pairs a frame's
+  constraints with that frame's joint state;
 * subscribes ``.../command`` (FIFO: every command applied, in order), ``.../task`` (each task
   starts an episode; see :mod:`services.sim.robot`), ``.../status`` (the servo's verdict ends
   the recording), ``.../constraints`` (video frames and the error plot: what the servo
@@ -296,6 +297,7 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
     clock = f"free-running, cameras at {args.camera_rate:g} Hz" if free else "lockstep"
     log.info("sim %s up with %s, %s (%s)", instance, ", ".join(robots), clock, settings.describe())
     period_ns = int(1e9 / (args.camera_rate if free else args.rate))
+    idle_period_ns = int(1e9 / args.rate)
     wall_last = time.monotonic()
     keepalive_ns = int(args.keepalive * 1e9)
     next_due = dict.fromkeys(robots, 0)
@@ -377,6 +379,7 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
                     log.info("%s task %s %r: %s", spec.robot, spec.task_id, spec.prompt, note,
                              extra=log_ids(spec.robot, spec.task_id))  # fmt: skip
                     publish(spec.robot, camera=True)
+                    next_due[spec.robot] = time.time_ns() + period_ns
             # every queued command first, then one frame per robot that moved: a frame published
             # between two queued commands would show a state older than the second one
             moved: dict[str, None] = {}
@@ -451,7 +454,10 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
             for rid, robot in robots.items():
                 if now < next_due[rid]:
                     continue
-                next_due[rid] = now + period_ns
+                # free-running, a robot without a task streams at --rate: N idle robots on one
+                # host would otherwise send N camera streams at --camera-rate for nothing
+                idle_free = free and robot.run is None
+                next_due[rid] = now + (idle_period_ns if idle_free else period_ns)
                 idle = free or robot.run is None or now - last_cmd[rid] > keepalive_ns
                 with failures.guard("camera", f"frame of {rid}"):
                     publish(rid, camera=idle)
