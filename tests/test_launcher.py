@@ -168,6 +168,14 @@ def test_up_builds_one_process_per_service_with_explicit_instances() -> None:
         )
     assert "--oracle" in specs[1].argv
     assert all(s.ready is not None for s in specs)
+    by = {s.name: s.argv for s in specs}
+    assert "--settle" not in by["servo"]  # lockstep by default: the first frame after counts
+    args = build_parser().parse_args(["up", "--camera-rate", "30", "--port", "7600"])
+    by = {s.name: s.argv for s in build_specs(args, live=lambda s, i: True, python="py")}
+    i = by["sim"].index("--camera-rate")
+    assert by["sim"][i + 1] == "30.0"
+    j = by["servo"].index("--settle")
+    assert by["servo"][j + 1] == "probing"  # free-running: probes settle, servoing streams
 
 
 def _up(tmp: Path, *extra: str) -> subprocess.Popen[str]:

@@ -7,7 +7,7 @@ from collections.abc import Callable
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from services.servo import (
@@ -257,6 +257,7 @@ def test_converges_with_measurement_noise() -> None:
 
 @settings(max_examples=20, deadline=None)
 @given(seed=st.integers(0, 10_000), m=st.integers(1, 3))
+@example(seed=182, m=1)  # the staircase's probes led away from the goal (a local run)
 def test_converges_on_random_linear_plants(seed: int, m: int) -> None:
     rng = np.random.default_rng(seed)
     A = well_conditioned(seed, m=m, n=3)
@@ -270,9 +271,13 @@ def test_converges_on_random_linear_plants(seed: int, m: int) -> None:
     stair = run(UIBVSController(ControllerConfig(probe_return=False)),
                 lambda q: A @ (q - q_star), np.zeros(3))  # fmt: skip
     assert stair[-1].state is S.CONVERGED, stair[-1].reason
-    # the staircase's probes move the arm (towards the goal or away), so it may even finish
-    # first; it never costs more than its 3 probes and two halvings of the error
-    assert len(stair) <= len(ref) + 3 + 2
+    # the staircase's probes move the arm, towards the goal or away (then far more steps than
+    # from the start: seed 182, m 1 took 12 against the analytic 6); after them its exact J
+    # servos as the analytic controller does from where the probes left the arm (0 extra
+    # steps over seeds 0-10000 step 7, m 1-3)
+    after_probes = run(AnalyticController(lambda q: A), lambda q: A @ (q - q_star),
+                       stair[2].q_cmd)  # fmt: skip
+    assert len(stair) <= 3 + len(after_probes) + 1
 
 
 # --------------------------------------------------------------------------- guards

@@ -217,13 +217,13 @@ class TaskRunner:
         self._last_cmd_q: np.ndarray | None = None
         self._last_cmd_ns: int | None = None
         self._cmd_ids: set[int] = set()
+        """Commands whose reached state a measurement may show: the last move, and the holds
+        sent after it that keep its state (checked against ``JointState.command_id``)."""
         self._applied_ns: int | None = None
         """First stamp at which the robot reported the last command applied: the settle test's
         clock starts there (a command applied late must not look settled at once)."""
         self._used_stamp_ns: int | None = None
         """Stamp of the frame the last controller step used (streaming: only newer ones)."""
-        """Commands whose reached state a measurement may show: the last move, and the holds
-        sent after it that keep its state (checked against ``JointState.command_id``)."""
         self._last_fresh_ns: int = 0
         self._fresh: deque[int] = deque(maxlen=21)
         self._holding = False

@@ -155,9 +155,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=0.0,
         metavar="HZ",
         help="free-running: the physics runs on the wall clock, commands take effect when they "
-        "arrive and every robot's camera (with its joint state) publishes at HZ whatever the "
-        "servo does, as a real robot's would. 0: lockstep, one --control-period of physics and "
-        "one frame per command, as `sim run` does (0)",
+        "arrive and the camera (with the joint state) of every robot with a task publishes at "
+        "HZ whatever the servo does, as a real robot's would (idle robots: at --rate); run the "
+        "servo with --settle probing. 0: lockstep, one --control-period of physics and one "
+        "frame per command, as `sim run` does (0)",
     )
     parser.add_argument(
         "--control-period",
