@@ -66,6 +66,15 @@ def prob_map(h: int = 48, w: int = 64) -> np.ndarray:
     return (255 / (1 + np.exp(-(10 - np.hypot(yy - 20, xx - 30))))).astype(np.uint8)
 
 
+def mask(**kw: object) -> MaskFrame:
+    """A valid MaskFrame with ``kw`` changed."""
+    fields: dict[str, object] = dict(
+        robot="a", frame_id=0, source_frame_id=0, source_stamp_ns=0, prob=prob_map(),
+        prompt="x", segmenter="s", latency_ms=1.0,
+    )  # fmt: skip
+    return MaskFrame(**{**fields, **kw})  # type: ignore[arg-type]
+
+
 def samples() -> dict[str, Message]:
     """One or more instances of every message type, covering the edge cases."""
     out: dict[str, Message] = {
@@ -415,47 +424,9 @@ def test_off_schema_payload_is_refused(
         (lambda: JointState(robot="a", frame_id=0, q=[["x"]]), "must be numeric"),
         (lambda: JointState(robot="a", frame_id=0, q=[[1.0]]), "must be 1-D"),
         (lambda: JointCommand(robot="a", frame_id=0, q_target=[1], gripper="grab"), "one of"),
-        (
-            lambda: MaskFrame(
-                robot="a",
-                frame_id=0,
-                source_frame_id=0,
-                source_stamp_ns=0,
-                prob=prob_map(),
-                prompt="x",
-                segmenter="s",
-                latency_ms=float("nan"),
-            ),
-            "latency_ms must be finite",
-        ),
-        (
-            lambda: MaskFrame(
-                robot="a",
-                frame_id=0,
-                source_frame_id=0,
-                source_stamp_ns=0,
-                prob=prob_map(),
-                prompt="x",
-                segmenter="s",
-                latency_ms=1.0,
-                infer_ms=-1.0,
-            ),  # fmt: skip
-            "infer_ms must be >= 0",
-        ),
-        (
-            lambda: MaskFrame(
-                robot="a",
-                frame_id=0,
-                source_frame_id=0,
-                source_stamp_ns=0,
-                prob=prob_map(),
-                prompt="x",
-                segmenter="s",
-                latency_ms=1.0,
-                batch=0,
-            ),  # fmt: skip
-            "batch must be >= 1",
-        ),
+        (lambda: mask(latency_ms=float("nan")), "latency_ms must be finite"),
+        (lambda: mask(infer_ms=-1.0), "infer_ms must be >= 0"),
+        (lambda: mask(batch=0), "batch must be >= 1"),
         (
             lambda: Constraints(
                 robot="a", frame_id=0, source_frame_id=0, found=True, error=[1, 2], labels=("a",)
