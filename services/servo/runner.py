@@ -497,11 +497,9 @@ class TaskRunner:
             return self._used_stamp_ns is None or stamp > self._used_stamp_ns
         if not self._follows_last_command(js, stamp):
             return False
-        if js.tracks_commands and (self._applied_ns is None or stamp < self._applied_ns):
-            self._applied_ns = stamp
-        start = self._applied_ns if js.tracks_commands else self._last_cmd_ns
-        assert start is not None
-        since = stamp - start
+        # the settle clock starts when the robot applied the command (on_joints saw it), else
+        # when it was sent
+        since = stamp - (self._applied_ns if self._applied_ns is not None else self._last_cmd_ns)
         if not (self.config.settle or (self.config.settle_probes and probing)):
             return True
         if (
