@@ -303,9 +303,7 @@ class TaskRunner:
         self._joints.append(js)
         if (
             js.tracks_commands
-            and js.command_id in self._cmd_ids
-            and self._last_cmd_ns is not None
-            and js.stamp_ns > self._last_cmd_ns
+            and self._follows_last_command(js, js.stamp_ns)
             and (self._applied_ns is None or js.stamp_ns < self._applied_ns)
         ):
             self._applied_ns = js.stamp_ns  # the robot applied the last command by then

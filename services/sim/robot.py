@@ -345,7 +345,10 @@ class SimRobot:
         self.state_ns = self.clock_ns()
         if self.run is None and self._resting:
             return  # idle and nothing moving: no physics to run until a command comes
+        t0 = self.physics.time
         self.physics.step(dt)
+        if self.physics.time == t0:
+            return  # less than a substep so far (it carries to the next call): nothing moved
         sig, last = self._pose_signature(), self._moved_sig
         moved = last.shape != sig.shape or float(np.max(np.abs(sig - last))) > 1e-7
         self._resting = not moved
