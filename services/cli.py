@@ -8,10 +8,12 @@ so ``promptservo --help`` and the gateway's commands never import torch.
 from __future__ import annotations
 
 import argparse
+import gc
 import importlib
 import importlib.util
 import sys
 from collections.abc import Sequence
+from typing import NoReturn
 
 from services import __version__
 
@@ -65,9 +67,26 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
 
 
+def exit_fast(code: int) -> NoReturn:
+    """End the process with ``code``, leaving its objects to the OS instead of the collector.
+
+    Interpreter exit would walk every object torch and onnxruntime made (1.3 s of a
+    segmenter's 1.8 s exit on 2 cores, time a SIGTERM'd container spends inside its stop
+    timeout). Atexit handlers and finalisers still run; only the last collection is skipped.
+    For a process's own entry point only: :func:`main` called in-process keeps the collector.
+    """
+    gc.freeze()
+    sys.exit(code)
+
+
+def entry() -> NoReturn:
+    """The ``promptservo`` program (and ``python -m services``)."""
+    exit_fast(main())
+
+
 class CliError(Exception):
     """An error a user can fix; printed without a traceback."""
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()

@@ -428,7 +428,7 @@ class _NotInThisImage(importlib.abc.MetaPathFinder):
         return None
 sys.meta_path.insert(0, _NotInThisImage())
 """
-RUN_CLI = BLOCKER + "from services.cli import main\nsys.exit(main(sys.argv[1:]))\n"
+RUN_CLI = BLOCKER + "from services.cli import entry\nentry()\n"
 
 
 # ========================================================================= static checks
@@ -1038,7 +1038,7 @@ def topology(
         for name in start_order(model):
             if name == "router":
                 ready = functools.partial(port_open, "127.0.0.1", tr.router_port)
-                sup.start(ProcessSpec("router", tr.router(), ready=ready))
+                sup.start(ProcessSpec("router", tr.router(), ready=ready, stack_dump=True))
                 sup.wait_ready(30, ["router"])
                 continue
             loc = locals_[name] = tr.local(name)
@@ -1051,6 +1051,7 @@ def topology(
                     env=loc.env,
                     cwd=loc.cwd,
                     ready=lambda u=url: check(u, 1.0) is None,
+                    stack_dump=True,
                 )
             )
         sup.wait_ready(90)

@@ -7,7 +7,7 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from services.cli import CliError
+from services.cli import CliError, exit_fast
 from services.gateway.cli import DESCRIPTION, add_arguments, run
 
 
@@ -25,4 +25,4 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    exit_fast(main())

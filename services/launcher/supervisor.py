@@ -46,6 +46,10 @@ __all__ = [
 
 _DEATHSIG = str(Path(__file__).with_name("deathsig.py"))
 
+STACK_DUMP_SIGNAL = signal.SIGUSR1
+"""What a straggler gets before SIGKILL; the services print their threads' stacks on it
+(``services.bus.runtime.lifecycle`` registers it; this module keeps to the standard library)."""
+
 Probe = Callable[[], bool]
 
 
@@ -72,6 +76,9 @@ class ProcessSpec:
     ready: Probe | None = None
     """True once the child serves; None: ready as soon as it runs."""
     cwd: str | None = None
+    stack_dump: bool = False
+    """The child prints its threads' stacks on :data:`STACK_DUMP_SIGNAL` (every promptservo
+    service does); the supervisor then asks a straggler for them before killing it."""
 
 
 @dataclass(frozen=True)
@@ -140,11 +147,14 @@ class Supervisor:
         *,
         tail_lines: int = 30,
         grace_s: float = 5.0,
+        dump_s: float = 1.0,
         deathsig: bool | None = None,
     ) -> None:
         self._sink = sink if sink is not None else sys.stdout
         self._tail_lines = tail_lines
         self.grace_s = grace_s
+        self.dump_s = dump_s
+        """How long a straggler gets to print its stacks before SIGKILL."""
         self.deathsig = sys.platform.startswith("linux") if deathsig is None else deathsig
         """Start children through :mod:`services.launcher.deathsig` (Linux)."""
         self._children: list[_Child] = []
@@ -367,23 +377,43 @@ class Supervisor:
 
     def stop(self, grace_s: float | None = None) -> dict[str, int]:
         """SIGTERM every child's group (last started first), wait up to ``grace_s``, SIGKILL
-        the stragglers; returns each child's exit status (negative: killed by that signal)."""
+        the stragglers; returns each child's exit status (negative: killed by that signal).
+
+        Each exit is logged with how long it took. A straggler whose spec has ``stack_dump``
+        is first sent :data:`STACK_DUMP_SIGNAL` and given ``dump_s`` to print its stacks, so
+        the log says where its shutdown hung.
+        """
         grace = self.grace_s if grace_s is None else grace_s
         for c in self._children:
             c.stopped = True
             c.restart_at = None
+        signalled: dict[str, float] = {}
         for c in reversed(self._children):
             if c.proc.poll() is None:
                 _signal_group(c.proc, signal.SIGTERM)
+                signalled[c.spec.name] = time.monotonic()
         deadline = time.monotonic() + grace
         for c in reversed(self._children):
             left = max(0.0, deadline - time.monotonic())
             try:
                 c.proc.wait(left)
             except subprocess.TimeoutExpired:
-                self.emit(c.spec.name, f"still running {grace:g} s after SIGTERM: killing it")
+                if c.spec.stack_dump:
+                    self.emit(
+                        c.spec.name,
+                        f"still running {grace:g} s after SIGTERM: its stacks, then SIGKILL",
+                    )
+                    _signal_group(c.proc, STACK_DUMP_SIGNAL)
+                    with contextlib.suppress(subprocess.TimeoutExpired):
+                        c.proc.wait(self.dump_s)
+                else:
+                    self.emit(c.spec.name, f"still running {grace:g} s after SIGTERM: killing it")
                 _signal_group(c.proc, signal.SIGKILL)
                 c.proc.wait()
+            else:
+                if c.spec.name in signalled:
+                    took = time.monotonic() - signalled[c.spec.name]
+                    self.emit(c.spec.name, f"exited {c.proc.returncode} {took:.1f} s after SIGTERM")
         for c in self._children:
             # the child is gone; stragglers in its group (its own children) go too
             _signal_group(c.proc, signal.SIGKILL)

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import os
 import sys
 import threading
@@ -58,6 +59,8 @@ API_KEY_FILE = "gateway-api-key"
 STATUS_FILE = "supervisor.json"
 """Name of the process status file in ``--out`` (read by the gateway)."""
 DB_FILE = "gateway.sqlite3"
+UP_SHUTDOWN_DEADLINE_S = 30.0
+"""``up`` stops its children first (each within the supervisor's grace), so it gets longer."""
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -306,7 +309,8 @@ def build_specs(
                 ready=lambda: port_open(host, gport) and gw_live(),
             )
         )
-    return specs
+    # every child is a promptservo service, which prints its stacks on the dump signal
+    return [dataclasses.replace(spec, stack_dump=True) for spec in specs]
 
 
 def run_up(args: argparse.Namespace, stop: threading.Event | None = None) -> int:
@@ -345,7 +349,9 @@ def run_up(args: argparse.Namespace, stop: threading.Event | None = None) -> int
         except OSError as exc:
             print(f"promptservo up: cannot write the bus credentials: {exc}", file=sys.stderr)
             return 2
-    flag: ShutdownFlag | threading.Event = stop if stop is not None else install_signal_handlers()
+    flag: ShutdownFlag | threading.Event = (
+        stop if stop is not None else install_signal_handlers(deadline_s=UP_SHUTDOWN_DEADLINE_S)
+    )
     sup = Supervisor()
     watchers: dict[str, LivelinessWatcher] = {}
     session = None

@@ -2,9 +2,8 @@
 
 from __future__ import annotations
 
-import sys
-
+from services.cli import exit_fast
 from services.servo.service import main
 
 if __name__ == "__main__":
-    sys.exit(main())
+    exit_fast(main())

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import atexit
 import contextlib
+import faulthandler
 import logging
 import signal
 import threading
@@ -16,9 +17,19 @@ import zenoh
 
 from services.bus.session import BusSettings, open_session
 
-__all__ = ["ShutdownFlag", "install_signal_handlers", "open_router", "run_router"]
+__all__ = [
+    "SHUTDOWN_DEADLINE_S",
+    "STACK_DUMP_SIGNAL",
+    "ShutdownFlag",
+    "install_signal_handlers",
+    "open_router",
+    "run_router",
+]
 
 log = logging.getLogger("promptservo.bus")
+
+STACK_DUMP_SIGNAL = signal.SIGUSR1
+"""Sent by the supervisor to a child that ignores SIGTERM: it prints its threads' stacks."""
 
 _OPEN: weakref.WeakSet[Any] = weakref.WeakSet()
 """Subscribers, watchers and responders not closed yet."""
@@ -70,20 +81,40 @@ class ShutdownFlag:
         return self.is_set()
 
 
+SHUTDOWN_DEADLINE_S = 8.0
+"""How long a service may take to exit after SIGTERM before it dumps its stacks and exits 1:
+under Docker's 10 s stop timeout, so a hung shutdown says where it hung instead of dying
+silently by SIGKILL."""
+
+
 def install_signal_handlers(
     flag: ShutdownFlag | None = None,
     signals: Sequence[signal.Signals] = (signal.SIGTERM, signal.SIGINT),
+    *,
+    deadline_s: float | None = SHUTDOWN_DEADLINE_S,
 ) -> ShutdownFlag:
     """Make SIGTERM/SIGINT set ``flag`` (a second one raises ``KeyboardInterrupt`` to force
-    exit, for a shutdown that hangs). Call from the main thread, as Python requires."""
+    exit, for a shutdown that hangs). Call from the main thread, as Python requires.
+
+    The first signal also arms a :mod:`faulthandler` watchdog: a process still alive
+    ``deadline_s`` later (None: never) prints every thread's stack to stderr and exits with
+    status 1. :data:`STACK_DUMP_SIGNAL` prints the stacks at any time (the supervisor sends it
+    to a child that outlives its grace period); both work even when the main thread is stuck in
+    native code, where no Python signal handler would run.
+    """
     flag = flag if flag is not None else ShutdownFlag()
     if threading.current_thread() is not threading.main_thread():
         raise RuntimeError("install_signal_handlers must be called from the main thread")
+    with contextlib.suppress(AttributeError, ValueError, OSError):  # no SIGUSR1 / no stderr fd
+        faulthandler.register(STACK_DUMP_SIGNAL, all_threads=True, chain=False)
 
     def handle(signum: int, frame: FrameType | None) -> None:
         if flag.is_set():
             raise KeyboardInterrupt
         flag.set(signal.Signals(signum).name)
+        if deadline_s is not None:
+            with contextlib.suppress(ValueError, OSError, RuntimeError):
+                faulthandler.dump_traceback_later(deadline_s, exit=True)
 
     for sig in signals:
         signal.signal(sig, handle)

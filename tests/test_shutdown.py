@@ -1,0 +1,139 @@
+"""A service that hangs while shutting down says where, and still ends.
+
+``install_signal_handlers`` arms a faulthandler watchdog on the first SIGTERM and prints every
+thread's stack on SIGUSR1; the supervisor asks a straggler for its stacks before SIGKILL.
+Each child here is a real process: the point is what a hung native call or exit does.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from services.bus.runtime.lifecycle import STACK_DUMP_SIGNAL
+from services.launcher.supervisor import STACK_DUMP_SIGNAL as SUPERVISOR_DUMP_SIGNAL
+from services.launcher.supervisor import ProcessSpec, Supervisor
+
+pytestmark = pytest.mark.timeout(60)
+ROOT = Path(__file__).resolve().parents[1]
+
+PRELUDE = f"""
+import atexit, sys, time
+sys.path.insert(0, {str(ROOT)!r})
+from services.bus.runtime.lifecycle import install_signal_handlers
+"""
+
+
+def spawn(body: str) -> subprocess.Popen[str]:
+    proc = subprocess.Popen(
+        [sys.executable, "-u", "-c", PRELUDE + body],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    assert proc.stdout is not None
+    assert proc.stdout.readline().strip() == "ready"
+    return proc
+
+
+def test_the_supervisor_and_the_services_agree_on_the_dump_signal() -> None:
+    assert STACK_DUMP_SIGNAL == SUPERVISOR_DUMP_SIGNAL
+
+
+def test_a_shutdown_that_hangs_past_the_deadline_prints_its_stack_and_exits_1() -> None:
+    proc = spawn(
+        "def close_the_camera_forever():\n"
+        "    time.sleep(120)\n"
+        "stop = install_signal_handlers(deadline_s=1.0)\n"
+        "print('ready', flush=True)\n"
+        "stop.wait()\n"
+        "close_the_camera_forever()\n"
+    )
+    t0 = time.monotonic()
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=30)
+    assert proc.returncode == 1
+    assert time.monotonic() - t0 < 15
+    assert "close_the_camera_forever" in err, err
+
+
+def test_the_deadline_also_covers_a_hang_in_the_interpreter_exit() -> None:
+    proc = spawn(
+        "def flush_a_dead_socket():\n"
+        "    time.sleep(120)\n"
+        "atexit.register(flush_a_dead_socket)\n"
+        "stop = install_signal_handlers(deadline_s=1.0)\n"
+        "print('ready', flush=True)\n"
+        "stop.wait()\n"
+    )
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=30)
+    assert proc.returncode == 1 and "flush_a_dead_socket" in err, err
+
+
+def test_a_prompt_shutdown_exits_0_with_the_watchdog_armed() -> None:
+    proc = spawn("stop = install_signal_handlers(deadline_s=5.0)\nprint('ready', flush=True)\n"
+                 "stop.wait()\n")  # fmt: skip
+    t0 = time.monotonic()
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=30)
+    assert proc.returncode == 0, err
+    assert time.monotonic() - t0 < 4 and "most recent call first" not in err
+
+
+def test_sigusr1_prints_every_threads_stack_and_the_service_goes_on() -> None:
+    proc = spawn(
+        "import threading\n"
+        "def segment_frames(stop):\n"
+        "    while not stop.wait(0.02):\n"
+        "        pass\n"
+        "stop = install_signal_handlers(deadline_s=None)\n"
+        "threading.Thread(target=lambda: time.sleep(120), name='zenoh-rx', daemon=True).start()\n"
+        "print('ready', flush=True)\n"
+        "segment_frames(stop)\n"
+        "print('stopped', flush=True)\n"
+    )
+    assert proc.stderr is not None
+    os.kill(proc.pid, STACK_DUMP_SIGNAL)
+    seen = []
+    deadline = time.monotonic() + 10
+    while not any("segment_frames" in line for line in seen) and time.monotonic() < deadline:
+        seen.append(proc.stderr.readline())
+    assert proc.poll() is None, "the dump signal must not end the service"
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=30)
+    dump = "".join(seen)
+    assert "segment_frames" in dump and dump.count("most recent call first") >= 2, dump
+    assert proc.returncode == 0 and "stopped" in out
+
+
+def test_the_supervisor_asks_a_straggler_for_its_stacks_before_killing_it() -> None:
+    body = (
+        "def undeclare_that_never_returns():\n"
+        "    time.sleep(120)\n"
+        "stop = install_signal_handlers(deadline_s=None)\n"
+        "print('ready', flush=True)\n"
+        "stop.wait()\n"
+        "undeclare_that_never_returns()\n"
+    )
+    sink = io.StringIO()
+    sup = Supervisor(sink, grace_s=0.5, dump_s=2.0)
+    sup.start(ProcessSpec("stuck", [sys.executable, "-u", "-c", PRELUDE + body], stack_dump=True))
+    fine = "stop = install_signal_handlers()\nprint('ready', flush=True)\nstop.wait()\n"
+    sup.start(ProcessSpec("fine", [sys.executable, "-u", "-c", PRELUDE + fine]))
+    deadline = time.monotonic() + 20
+    while sink.getvalue().count("ready") < 2 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    codes = sup.stop()
+    text = sink.getvalue()
+    assert codes == {"stuck": -signal.SIGKILL, "fine": 0}, text
+    assert "[stuck] still running 0.5 s after SIGTERM: its stacks, then SIGKILL" in text
+    assert "undeclare_that_never_returns" in text, text
+    assert "[fine] exited 0" in text and "s after SIGTERM" in text
