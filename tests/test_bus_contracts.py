@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import faulthandler
 import json
 import os
 import struct
@@ -621,16 +622,18 @@ def test_sigterm_and_sigint_set_the_shutdown_flag() -> None:
 
     saved = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGINT)}
     try:
-        flag = install_signal_handlers()
+        # no shutdown watchdog in the test process (tests/test_shutdown.py runs it in children)
+        flag = install_signal_handlers(deadline_s=None)
         assert not flag.is_set()
         signal.raise_signal(signal.SIGTERM)
         assert flag.is_set() and flag.signal == "SIGTERM"
         with pytest.raises(KeyboardInterrupt):  # a second signal forces the exit
             signal.raise_signal(signal.SIGINT)
-        own = install_signal_handlers(ShutdownFlag())
+        own = install_signal_handlers(ShutdownFlag(), deadline_s=None)
         signal.raise_signal(signal.SIGINT)
         assert own.wait(0) and own.signal == "SIGINT"
     finally:
+        faulthandler.cancel_dump_traceback_later()
         for s, h in saved.items():
             signal.signal(s, h)
 

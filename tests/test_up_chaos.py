@@ -117,7 +117,10 @@ class Up:
         deadline = time.monotonic() + 30
         while True:
             r = self.http("POST", "/v1/tasks", json={"robot": robot, "prompt": prompt})
-            if r.status_code == 202 or time.monotonic() > deadline or "robot_" not in r.text:
+            # a robot that looks disconnected, or a 503 (Retry-After) while a restarted
+            # service's liveliness token reaches the gateway: a client tries again
+            again = "robot_" in r.text or r.status_code == 503
+            if r.status_code == 202 or time.monotonic() > deadline or not again:
                 break
             time.sleep(0.2)
         assert r.status_code == 202, r.text
@@ -405,8 +408,16 @@ def test_a_router_restart_with_a_segmenter_dying_meanwhile_leaves_every_robot_se
     other segmenter that the dead one's liveliness token went away. After `up` has restarted
     both, each robot must be segmented by a live segmenter again: tasks on both succeed."""
     stack.wait_all_live()
-    for name in ("router", "segmenter-1"):
+    victims = ("router", "segmenter-1")
+    before = {n: stack.status_file()[n]["restarts"] for n in victims}
+    for name in victims:
         os.kill(stack.pid(name), signal.SIGKILL)
+    # Until `up` has seen the deaths, the old view (all live, gateway ready) still holds:
+    # wait for both restarts first, then for the stack to be whole again.
+    restarted = until(
+        lambda: all(stack.status_file()[n]["restarts"] > before[n] for n in victims), 60
+    )
+    assert restarted, f"up did not restart {victims}:\n{stack.tail()}"
     stack.wait_all_live(120)
     tids = [stack.post(robot) for robot in ("robot-0", "robot-1")]
     for tid in tids:
