@@ -621,6 +621,8 @@ def test_sigterm_and_sigint_set_the_shutdown_flag() -> None:
     import signal
 
     saved = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGINT)}
+    wakeup = signal.set_wakeup_fd(-1)
+    signal.set_wakeup_fd(wakeup)
     try:
         # no shutdown watchdog in the test process (tests/test_shutdown.py runs it in children)
         flag = install_signal_handlers(deadline_s=None)
@@ -634,6 +636,7 @@ def test_sigterm_and_sigint_set_the_shutdown_flag() -> None:
         assert own.wait(0) and own.signal == "SIGINT"
     finally:
         faulthandler.cancel_dump_traceback_later()
+        signal.set_wakeup_fd(wakeup)
         for s, h in saved.items():
             signal.signal(s, h)
 

@@ -64,6 +64,31 @@ def test_a_shutdown_that_hangs_past_the_deadline_prints_its_stack_and_exits_1() 
     assert "close_the_camera_forever" in err, err
 
 
+def test_a_main_thread_stuck_in_native_code_still_stops_within_the_deadline() -> None:
+    """A deadlock in C (a second lock of a default pthread mutex, GIL released as in a Zenoh
+    or model-runtime call) never returns to Python, so no Python signal handler runs there."""
+    proc = spawn(
+        "import ctypes\n"
+        "libc = ctypes.CDLL(None)\n"
+        "mutex = ctypes.create_string_buffer(64)  # zeroed: PTHREAD_MUTEX_INITIALIZER on glibc\n"
+        "def stuck_in_native_code():\n"
+        "    libc.pthread_mutex_lock(mutex)\n"
+        "    libc.pthread_mutex_lock(mutex)\n"
+        "stop = install_signal_handlers(deadline_s=1.0)\n"
+        "print('ready', flush=True)\n"
+        "stuck_in_native_code()\n"
+    )
+    time.sleep(0.5)  # inside the second lock by now, not between bytecodes
+    t0 = time.monotonic()
+    proc.send_signal(signal.SIGTERM)
+    try:
+        _, err = proc.communicate(timeout=20)
+    finally:
+        proc.kill()
+    assert proc.returncode == 1 and time.monotonic() - t0 < 15
+    assert "stuck_in_native_code" in err, err
+
+
 def test_the_deadline_also_covers_a_hang_in_the_interpreter_exit() -> None:
     proc = spawn(
         "def flush_a_dead_socket():\n"

@@ -7,6 +7,7 @@ import contextlib
 import faulthandler
 import logging
 import signal
+import socket
 import threading
 import weakref
 from collections.abc import Callable, Iterable, Sequence
@@ -98,27 +99,74 @@ def install_signal_handlers(
 
     The first signal also arms a :mod:`faulthandler` watchdog: a process still alive
     ``deadline_s`` later (None: never) prints every thread's stack to stderr and exits with
-    status 1. :data:`STACK_DUMP_SIGNAL` prints the stacks at any time (the supervisor sends it
-    to a child that outlives its grace period); both work even when the main thread is stuck in
-    native code, where no Python signal handler would run.
+    status 1. Python runs signal handlers only in the main thread, between bytecodes, so a main
+    thread stuck in native code (a Zenoh call, a model runtime) would never see the signal: a
+    watcher thread reads the signal from :func:`signal.set_wakeup_fd` as well, and sets the flag
+    and arms the watchdog itself. :data:`STACK_DUMP_SIGNAL` prints the stacks at any time (the
+    supervisor sends it to a child that outlives its grace period).
     """
     flag = flag if flag is not None else ShutdownFlag()
     if threading.current_thread() is not threading.main_thread():
         raise RuntimeError("install_signal_handlers must be called from the main thread")
     with contextlib.suppress(AttributeError, ValueError, OSError):  # no SIGUSR1 / no stderr fd
         faulthandler.register(STACK_DUMP_SIGNAL, all_threads=True, chain=False)
+    once = threading.Lock()
+    armed: list[bool] = []
+
+    def begin(signum: int) -> None:
+        flag.set(signal.Signals(signum).name)
+        if deadline_s is None:
+            return
+        with once:
+            if armed:
+                return
+            armed.append(True)
+        with contextlib.suppress(ValueError, OSError, RuntimeError):
+            faulthandler.dump_traceback_later(deadline_s, exit=True)
+
+    delivered = [0]
 
     def handle(signum: int, frame: FrameType | None) -> None:
-        if flag.is_set():
+        delivered[0] += 1
+        if delivered[0] > 1:
             raise KeyboardInterrupt
-        flag.set(signal.Signals(signum).name)
-        if deadline_s is not None:
-            with contextlib.suppress(ValueError, OSError, RuntimeError):
-                faulthandler.dump_traceback_later(deadline_s, exit=True)
+        begin(signum)
 
     for sig in signals:
         signal.signal(sig, handle)
+    _watch_wakeup_fd({int(s) for s in signals}, begin)
     return flag
+
+
+def _watch_wakeup_fd(signums: set[int], begin: Callable[[int], None]) -> None:
+    """Call ``begin(signum)`` from a thread of its own when one of ``signums`` arrives.
+
+    Python's C-level handler writes each signal's number to the wakeup fd at once, whatever the
+    main thread is doing. One fd per process: an asyncio loop that sets its own replaces this
+    one, and then only the Python handler (which runs once the main thread is free) is left.
+    """
+    try:
+        reader, writer = socket.socketpair()
+        writer.setblocking(False)
+        signal.set_wakeup_fd(writer.fileno(), warn_on_full_buffer=False)
+    except (OSError, ValueError):
+        return
+
+    def watch() -> None:
+        keep = writer  # the fd stays open for as long as the process may write to it
+        while True:
+            try:
+                data = reader.recv(64)
+            except OSError:
+                return
+            if not data:
+                return
+            for signum in data:
+                if signum in signums:
+                    begin(signum)
+        del keep
+
+    threading.Thread(target=watch, name="shutdown-signals", daemon=True).start()
 
 
 # ------------------------------------------------------------------------------------ router
