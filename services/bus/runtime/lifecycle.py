@@ -152,8 +152,8 @@ def _watch_wakeup_fd(signums: set[int], begin: Callable[[int], None]) -> None:
     except (OSError, ValueError):
         return
 
-    def watch() -> None:
-        keep = writer  # the fd stays open for as long as the process may write to it
+    def watch(reader: socket.socket, writer: socket.socket) -> None:
+        # ``writer`` is held here: the process writes to its fd for as long as this runs
         while True:
             try:
                 data = reader.recv(64)
@@ -164,9 +164,10 @@ def _watch_wakeup_fd(signums: set[int], begin: Callable[[int], None]) -> None:
             for signum in data:
                 if signum in signums:
                     begin(signum)
-        del keep
 
-    threading.Thread(target=watch, name="shutdown-signals", daemon=True).start()
+    threading.Thread(
+        target=watch, args=(reader, writer), name="shutdown-signals", daemon=True
+    ).start()
 
 
 # ------------------------------------------------------------------------------------ router
