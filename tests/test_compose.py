@@ -1032,7 +1032,7 @@ def topology(
     tr = Translation(model, tmp_path)
     check = load_script("healthcheck").check
     log = io.StringIO()
-    sup = Supervisor(log, grace_s=10.0)
+    sup = Supervisor(log, grace_s=10.0, tail_lines=120)  # room for a straggler's stacks
     locals_: dict[str, Local] = {}
     try:
         for name in start_order(model):
@@ -1107,4 +1107,8 @@ def test_the_compose_topology_runs_as_local_processes_and_drives_a_task(topology
     db = Path(locals_["gateway"].env["PROMPTSERVO_DB"])
     assert db.is_file() and db.is_relative_to(tr.tmp / "volumes")
     codes = sup.stop()
-    assert codes and all(code == 0 for code in codes.values()), f"unclean exits {codes}\n{tail()}"
+    unclean = [name for name, code in codes.items() if code != 0]
+    # each unclean child's own last lines first (its stacks, if it hung): a long log is cut
+    # in the middle, and the whole log's tail is mostly the others' shutdown
+    own = "\n".join(f"--- {name} ---\n" + "\n".join(sup.tail(name)) for name in unclean)
+    assert codes and not unclean, f"unclean exits {codes}\n{own}\n--- all ---\n{tail()}"
