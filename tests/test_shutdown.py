@@ -12,12 +12,13 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
 import pytest
 
-from services.bus.runtime.lifecycle import STACK_DUMP_SIGNAL
+from services.bus.runtime.lifecycle import STACK_DUMP_SIGNAL, ShutdownFlag
 from services.launcher.supervisor import STACK_DUMP_SIGNAL as SUPERVISOR_DUMP_SIGNAL
 from services.launcher.supervisor import ProcessSpec, Supervisor
 
@@ -41,6 +42,58 @@ def spawn(body: str) -> subprocess.Popen[str]:
     assert proc.stdout is not None
     assert proc.stdout.readline().strip() == "ready"
     return proc
+
+
+def test_a_sigterm_that_lands_inside_the_loops_wait_never_deadlocks_it() -> None:
+    """The main loop spends nearly all its time inside ``stop.wait(0)``. With a
+    ``threading.Event`` behind the flag, a handler that set it there took the lock that the
+    interrupted ``wait`` held: 5 of 12 such children hung. Eight must all stop."""
+    body = (
+        "stop = install_signal_handlers(deadline_s=None)\n"
+        "print('ready', flush=True)\n"
+        "while not stop.wait(0):\n"
+        "    pass\n"
+        "print('stopped', flush=True)\n"
+    )
+    procs = [spawn(body) for _ in range(8)]
+    time.sleep(0.3)
+    for proc in procs:
+        proc.send_signal(signal.SIGTERM)
+    hung = 0
+    for proc in procs:
+        try:
+            out, _ = proc.communicate(timeout=10)
+            assert proc.returncode == 0 and "stopped" in out
+        except subprocess.TimeoutExpired:
+            hung += 1
+            proc.kill()
+            proc.communicate()
+    assert hung == 0, f"{hung} of 8 deadlocked on SIGTERM"
+
+
+def test_the_flag_waits_wakes_and_times_out_like_an_event() -> None:
+    flag = ShutdownFlag()
+    t0 = time.monotonic()
+    assert flag.wait(0.05) is False and not flag and not flag.is_set()
+    assert 0.04 < time.monotonic() - t0 < 2
+    assert flag.wait(0) is False
+    woke: list[float] = []
+
+    def waiter() -> None:
+        flag.wait()  # no timeout: until set
+        woke.append(time.monotonic())
+
+    threads = [threading.Thread(target=waiter) for _ in range(3)]
+    for t in threads:
+        t.start()
+    time.sleep(0.1)
+    set_at = time.monotonic()
+    flag.set("SIGTERM")
+    flag.set("SIGINT")  # the first reason stays
+    for t in threads:
+        t.join(5)
+    assert len(woke) == 3 and max(woke) - set_at < 1.0
+    assert flag.wait(0) and flag.wait(None) and flag and flag.signal == "SIGTERM"
 
 
 def test_the_supervisor_and_the_services_agree_on_the_dump_signal() -> None:

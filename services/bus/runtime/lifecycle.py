@@ -6,6 +6,9 @@ import atexit
 import contextlib
 import faulthandler
 import logging
+import math
+import os
+import select
 import signal
 import socket
 import threading
@@ -61,25 +64,49 @@ def _join(threads: Iterable[threading.Thread], timeout: float = 2.0) -> None:
 
 
 class ShutdownFlag:
-    """Set once on SIGTERM/SIGINT; service loops poll ``is_set()`` or ``wait()`` on it."""
+    """Set once on SIGTERM/SIGINT; service loops poll ``is_set()`` or ``wait()`` on it.
+
+    Safe to set from a signal handler: :meth:`set` takes no lock. A ``threading.Event`` would
+    not be: its ``set()`` takes the lock its ``wait()`` holds around its checks, and Python
+    runs a handler in the main thread between any two bytecodes, so a SIGTERM that lands while
+    the main loop is inside ``Event.wait`` deadlocks the process (a segmenter and a sim did, in
+    CI and here). Waiters poll a pipe that :meth:`set` writes one byte to and nobody drains.
+    """
 
     def __init__(self) -> None:
-        self._event = threading.Event()
         self.signal: str | None = None
+        self._set = False
+        self._r, self._w = os.pipe()
+        os.set_blocking(self._w, False)
 
     def set(self, reason: str | None = None) -> None:
         if reason and self.signal is None:
             self.signal = reason
-        self._event.set()
+        if not self._set:
+            self._set = True
+            with contextlib.suppress(OSError):  # full or closed: a byte is there already
+                os.write(self._w, b"!")
 
     def is_set(self) -> bool:
-        return self._event.is_set()
+        return self._set
 
     def wait(self, timeout: float | None = None) -> bool:
-        return self._event.wait(timeout)
+        """True once set; False when ``timeout`` seconds passed first (None: wait for it)."""
+        if self._set:
+            return True
+        poller = select.poll()  # one per call: a poll object refuses concurrent poll()s
+        poller.register(self._r, select.POLLIN)
+        poller.poll(None if timeout is None else max(0, math.ceil(timeout * 1000)))
+        return self._set
 
     def __bool__(self) -> bool:
         return self.is_set()
+
+    def __del__(self) -> None:
+        for fd in (getattr(self, "_r", None), getattr(self, "_w", None)):
+            if fd is not None:
+                with contextlib.suppress(OSError):
+                    os.close(fd)
 
 
 SHUTDOWN_DEADLINE_S = 8.0
@@ -110,19 +137,15 @@ def install_signal_handlers(
         raise RuntimeError("install_signal_handlers must be called from the main thread")
     with contextlib.suppress(AttributeError, ValueError, OSError):  # no SIGUSR1 / no stderr fd
         faulthandler.register(STACK_DUMP_SIGNAL, all_threads=True, chain=False)
-    once = threading.Lock()
     armed: list[bool] = []
 
     def begin(signum: int) -> None:
+        # called from the signal handler and the signal thread: no locks here (see ShutdownFlag)
+        if deadline_s is not None and not armed:
+            armed.append(True)  # at worst armed twice, which only restarts the clock
+            with contextlib.suppress(ValueError, OSError, RuntimeError):
+                faulthandler.dump_traceback_later(deadline_s, exit=True)
         flag.set(signal.Signals(signum).name)
-        if deadline_s is None:
-            return
-        with once:
-            if armed:
-                return
-            armed.append(True)
-        with contextlib.suppress(ValueError, OSError, RuntimeError):
-            faulthandler.dump_traceback_later(deadline_s, exit=True)
 
     delivered = [0]
 
