@@ -15,6 +15,7 @@ import sys
 import threading
 import time
 from pathlib import Path
+from typing import IO
 
 import pytest
 
@@ -179,14 +180,23 @@ def test_sigusr1_prints_every_threads_stack_and_the_service_goes_on() -> None:
         "print('stopped', flush=True)\n"
     )
     assert proc.stderr is not None
+    seen: list[str] = []
+
+    def pump(stream: IO[str]) -> None:  # read in a thread: a readline() here could block
+        for line in stream:
+            seen.append(line)
+
+    threading.Thread(target=pump, args=(proc.stderr,), daemon=True).start()
+    time.sleep(0.3)  # inside segment_frames by now, not still printing 'ready'
     os.kill(proc.pid, STACK_DUMP_SIGNAL)
-    seen = []
     deadline = time.monotonic() + 10
     while not any("segment_frames" in line for line in seen) and time.monotonic() < deadline:
-        seen.append(proc.stderr.readline())
+        time.sleep(0.05)
     assert proc.poll() is None, "the dump signal must not end the service"
     proc.send_signal(signal.SIGTERM)
-    out, err = proc.communicate(timeout=30)
+    assert proc.stdout is not None
+    out = proc.stdout.read()
+    proc.wait(30)
     dump = "".join(seen)
     assert "segment_frames" in dump and dump.count("most recent call first") >= 2, dump
     assert proc.returncode == 0 and "stopped" in out
