@@ -69,8 +69,9 @@ class ShutdownFlag:
     Safe to set from a signal handler: :meth:`set` takes no lock. A ``threading.Event`` would
     not be: its ``set()`` takes the lock its ``wait()`` holds around its checks, and Python
     runs a handler in the main thread between any two bytecodes, so a SIGTERM that lands while
-    the main loop is inside ``Event.wait`` deadlocks the process (a segmenter and a sim did, in
-    CI and here). Waiters poll a pipe that :meth:`set` writes one byte to and nobody drains.
+    the main loop is inside ``Event.wait`` deadlocks the process (a sim's stack dump showed it;
+    a segmenter that hung in CI most likely did the same). Waiters poll a pipe that
+    :meth:`set` writes one byte to and nobody drains.
     """
 
     def __init__(self) -> None:
