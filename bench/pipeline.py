@@ -162,6 +162,14 @@ def main() -> None:
         "(0: the lockstep sim; 0)",
     )
     ap.add_argument(
+        "--render",
+        default="plane",
+        metavar="plane|exact[,...]",
+        help="the sim camera's renderer: frames cut from the baked table plane (plane) or drawn "
+        "from scratch (exact, the sim's --exact-render); both (plane,exact) run one after the "
+        "other (plane)",
+    )
+    ap.add_argument(
         "--json",
         action="store_true",
         help="print one JSON object of the figures on stdout (the text goes to stderr)",
@@ -188,19 +196,23 @@ def main() -> None:
         ap.error(f"--robots takes robot counts separated by commas, got {args.robots!r}")
     if min(counts) < 1 or args.grasps < 0:
         ap.error("--robots must be >= 1 and --grasps >= 0")
+    renders = [v.strip() for v in str(args.render).split(",") if v.strip()]
+    if not renders or any(v not in ("plane", "exact") for v in renders):
+        ap.error(f"--render takes plane and/or exact, separated by commas, got {args.render!r}")
 
     def say(text: str) -> None:
         print(text, file=sys.stderr if args.json else sys.stdout, flush=True)
 
     rates = [0.0, args.camera_rate or 30.0] if args.compare else [args.camera_rate]
     runs: dict[str, dict[str, Any]] = {}
-    for rate in rates:
+    for render, rate in ((r, c) for r in renders for c in rates):
         first: float | None = None
         for n in counts:
-            res = measure(args, rate, n, say)
+            res = measure(args, rate, n, say, exact_render=render == "exact")
             first = res["steps_per_s"] if first is None else first
             res["throughput_vs_first"] = res["steps_per_s"] / first if first else None
-            runs[f"{'free' if rate > 0 else 'lockstep'}-{res['robots']}"] = res
+            key = f"{'free' if rate > 0 else 'lockstep'}-{res['robots']}"
+            runs[key if len(renders) == 1 else f"{render}-{key}"] = res
             say(f"  total throughput {res['throughput_vs_first']:.2f}x the first run's of this "
                 f"clock\n" if len(counts) > 1 and res["throughput_vs_first"] else "")  # fmt: skip
     if args.json:
@@ -209,7 +221,11 @@ def main() -> None:
 
 
 def measure(
-    args: argparse.Namespace, camera_rate: float, n_robots: int, say: Callable[[str], None]
+    args: argparse.Namespace,
+    camera_rate: float,
+    n_robots: int,
+    say: Callable[[str], None],
+    exact_render: bool = False,
 ) -> dict[str, Any]:
     """Start the stack (the sim lockstep, or free-running at ``camera_rate``) with ``n_robots``,
     drive it for ``--duration`` s (or ``--grasps`` tasks), stop it; the figures measured."""
@@ -245,7 +261,8 @@ def measure(
     settle = ["--settle", "probing"] if camera_rate > 0 else []
     sup.start(ProcessSpec("servo", [*m, "services.servo", *settle, *bus], ready=live("servo")))
     sim = [*m, "services.sim", "--scene", args.scene, "--no-video", "--out", str(tmp / "runs"),
-           "--robots", str(len(robots)), "--camera-rate", str(camera_rate)]  # fmt: skip
+           "--robots", str(len(robots)), "--camera-rate", str(camera_rate),
+           *(["--exact-render"] if exact_render else [])]  # fmt: skip
     sup.start(ProcessSpec("sim", [*sim, "--camera-encoding", args.camera_encoding, *bus],
                           ready=live("sim")))  # fmt: skip
     try:
@@ -327,7 +344,8 @@ def measure(
 
     say(f"segmenter: {model_text}; device {args.device}")
     clock = f"free-running, {camera_rate:g} Hz" if camera_rate > 0 else "lockstep"
-    say(f"{len(robots)} robot(s) over scene(s) {args.scene}+i; sim {clock}; camera "
+    render = "exact renders" if exact_render else "frames cut from the baked plane"
+    say(f"{len(robots)} robot(s) over scene(s) {args.scene}+i; sim {clock}, {render}; camera "
         f"{args.camera_encoding}, masks {args.mask_encoding}")  # fmt: skip
     t_end = time.monotonic() + args.duration
     n_tasks = 0
@@ -436,6 +454,7 @@ def measure(
         "sim_clock": f"free-running, cameras at {camera_rate:g} Hz"
         if camera_rate > 0
         else "lockstep",
+        "render": "exact" if exact_render else "plane",
         "duration_s": args.duration,
         "commands": n_cmds,
         "steps_per_s": round(total, 3),

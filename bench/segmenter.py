@@ -1,7 +1,7 @@
 """Time the segmenter's backends side by side on native-size frames, and check they agree.
 
     python bench/segmenter.py [--checkpoint models/tabletop-tiny] [--frames 40] [--threads 2]
-                              [--backends torch,onnx] [--eval 48]
+                              [--backends torch,onnx] [--eval 48] [--batches 1,2,4,8]
 
 Frames are workspace views rendered at the checkpoint's native size (what the simulator's
 camera renders), one prompt per frame (its largest visible object's default prompt), batch 1.
@@ -18,6 +18,7 @@ against the frames' ground-truth masks. Asserts nothing (budget: 40 ms per frame
 from __future__ import annotations
 
 import argparse
+import functools
 import statistics
 import time
 from collections.abc import Callable
@@ -76,6 +77,13 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2, help="CPU threads (2)")
     ap.add_argument("--backends", default="torch,onnx", help="comma-separated (torch,onnx)")
     ap.add_argument("--eval", type=int, default=48, help="frames for the agreement check")
+    ap.add_argument(
+        "--batches",
+        default="",
+        metavar="B[,B...]",
+        help="also time Segmenter.predict on batches of these sizes (e.g. 1,2,4,8): the cost "
+        "per frame that batching across robots can save; off by default",
+    )
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     ckpt = args.checkpoint or default_model_dir()
@@ -129,6 +137,26 @@ def main() -> None:
                     f"  {name} vs {names[0]}: {base['median'] / stats[name]['median']:.2f}x "
                     f"(wall median), {base['cpu'] / stats[name]['cpu']:.2f}x (cpu)"
                 )
+
+    sizes = [int(b) for b in args.batches.split(",") if b.strip()]
+    if sizes:
+        print("Segmenter.predict by batch size (the frames of one call; wall ms)")
+        for name, seg in segs.items():
+            seg.batch_size = max(sizes)
+            one = None
+            for b in sizes:
+                batch = [data[i % len(data)] for i in range(b)]
+                imgs, prompts = [d[0] for d in batch], [d[2] for d in batch]
+                seg.predict(imgs, prompts)  # warm-up at this shape
+                call = functools.partial(seg.predict, imgs, prompts)
+                st = interleaved({name: lambda _i, call=call: call()}, args.frames)[name]
+                per = st["median"] / b
+                one = per if one is None else one
+                print(
+                    f"  {name:<6} batch {b:2d}: {st['median']:7.2f} ms a call, {per:6.2f} ms a "
+                    f"frame ({one / per:.2f}x the first size's throughput)"
+                )
+            seg.batch_size = 1
 
     evalset = data[: args.eval]
     maps = {n: [s.predict(img, p)[0] for img, _, p in evalset] for n, s in segs.items()}

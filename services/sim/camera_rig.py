@@ -32,6 +32,7 @@ from services.world.camera import (
     unproject,
 )
 from services.world.render import RenderEffects, View, render_view
+from services.world.render.plane import PlaneCache
 from services.world.scene import Scene
 
 __all__ = ["CameraMount", "EyeInHandCamera"]
@@ -77,6 +78,7 @@ class EyeInHandCamera:
         size: tuple[int, int] = (224, 224),
         heuristics: Heuristics | None = None,
         noise_sigma: float = 0.0,
+        exact: bool = False,
     ) -> None:
         self.mount = mount if mount is not None else CameraMount()
         h, w = (int(v) for v in size)
@@ -97,6 +99,25 @@ class EyeInHandCamera:
         self.offset: NDArray[np.float64] = -seen[0]
         """Camera (x, y) relative to the grasp point in the gripper frame (x along the approach
         axis, y toward the left finger), metres."""
+        self.planes: PlaneCache | None = None
+        """Straight-down frames are cut from the table plane, baked once per arrangement of
+        the objects (:mod:`services.world.render.plane`): about 1 ms a frame instead of 7-15.
+        ``exact=True`` (``--exact-render``), or a tilted mount, draws every frame."""
+        if not exact and m.pitch == 0.0 and m.roll == 0.0:
+            self.planes = PlaneCache(self.metres_per_pixel())
+        self._exact_renders = 0
+
+    def render_counts(self) -> tuple[int, int, int]:
+        """Frames (cut from the plane, rendered exactly) and bakes so far."""
+        p = self.planes
+        if p is None:
+            return (0, self._exact_renders, 0)
+        return (p.hits, p.exact, p.bakes)
+
+    def prime(self, scene: Scene) -> None:
+        """Bake ``scene``'s plane now (an episode's start), so its first frame is a cut-out."""
+        if self.planes is not None:
+            self.planes.prime(scene)
 
     def pose(self, ee_pose: Sequence[float] | NDArray[np.float64]) -> CameraPose:
         """The camera pose for a grasp-point pose ``(x, y, heading)``."""
@@ -135,6 +156,16 @@ class EyeInHandCamera:
         """What the camera sees with the gripper at ``ee_pose``: image + visible masks."""
         if self.effects is not None and rng is None:
             raise ValueError("a noisy camera needs rng=np.random.default_rng(seed) to render")
+        if self.planes is not None:
+            return self.planes.render(
+                scene,
+                self.pose(ee_pose),
+                self.size,
+                fov_deg=self.mount.fov_deg,
+                effects=self.effects,
+                rng=rng,
+            )
+        self._exact_renders += 1
         return render_view(
             scene,
             self.pose(ee_pose),

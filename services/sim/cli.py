@@ -64,6 +64,12 @@ def _loop_arguments(p: argparse.ArgumentParser) -> None:
         help="camera sensor noise, Gaussian sigma in 0..1 image units (default 0)",
     )
     p.add_argument(
+        "--exact-render",
+        action="store_true",
+        help="draw every camera frame from scratch instead of cutting it from the table plane "
+        "baked once per arrangement of the objects (the two differ by one resampling)",
+    )
+    p.add_argument(
         "--no-track",
         action="store_true",
         help="compose from every mask pixel above 0.5 instead of following one blob (the "

@@ -76,6 +76,7 @@ def loop_config(args: argparse.Namespace) -> LoopConfig:
             controller=args.controller,
             max_steps=args.max_steps,
             noise_sigma=args.noise,
+            exact_render=getattr(args, "exact_render", False),
             track_target=not getattr(args, "no_track", False),
         )
     except ValueError as exc:
@@ -260,7 +261,7 @@ def run_show_command(args: argparse.Namespace) -> int:
 
         cap = robot.capture()
         frame = Frame(0, f"{gscene.source}: start view", cap.view, None, None,
-                      cap.physics_state, cap.footprint, None, cap.scene)  # fmt: skip
+                      robot.physics.state(), cap.footprint, None, cap.scene)  # fmt: skip
         img = compose_frame(frame, TopView(gscene.scene.table))
         path = Path(args.out)
         path.parent.mkdir(parents=True, exist_ok=True)

@@ -46,6 +46,9 @@ class LoopConfig:
     tolerance: float = 2.0
     gain: float = 0.5
     noise_sigma: float = 0.0
+    exact_render: bool = False
+    """Draw every camera frame from scratch instead of cutting it from the baked table plane
+    (:class:`~services.sim.camera_rig.EyeInHandCamera`); the two differ by one resampling."""
     mount: CameraMount = field(default_factory=CameraMount)
     heuristics: Heuristics = field(default_factory=Heuristics)
     track_target: bool = True

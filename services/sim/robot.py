@@ -106,11 +106,14 @@ def carry_directions(
 
 @dataclass(frozen=True)
 class Capture:
-    """One rendered state: what a camera frame showed, kept for the oracle and the video."""
+    """One rendered state: what a camera frame showed, kept for the oracle and the video.
+
+    ``physics_state`` (the top view's snapshot) is taken only by a robot that records video:
+    at 30 Hz for several robots it was a tenth of the sim's time, for frames nobody drew."""
 
     view: View
     scene: Scene
-    physics_state: dict[str, Any]
+    physics_state: dict[str, Any] | None
     footprint: NDArray[np.float64]
     q: NDArray[np.float64]
     ee_pose: NDArray[np.float64]
@@ -136,6 +139,8 @@ class TaskRun:
     used_constraints: tuple[str, ...] = ()
     t0: float = field(default_factory=time.perf_counter)
     sim_t0: float = 0.0
+    renders0: tuple[int, int, int] = (0, 0, 0)
+    """The camera's (cut, exact, bakes) counts when the task began."""
     out_dir: Path | None = None
 
     @property
@@ -166,7 +171,11 @@ class SimRobot:
         self.clock_ns = clock_ns
         self.controller_name = controller_name
         self.camera = EyeInHandCamera(
-            self.config.mount, size, self.config.heuristics, self.config.noise_sigma
+            self.config.mount,
+            size,
+            self.config.heuristics,
+            self.config.noise_sigma,
+            exact=self.config.exact_render,
         )
         self.frames: FrameCache[Capture] = FrameCache(cache)
         self.names = {str(o.id): object_label(o) for o in gscene.scene.objects}
@@ -186,6 +195,7 @@ class SimRobot:
 
     def _reset(self) -> None:
         self.scene = self.gscene.scene
+        self.camera.prime(self.scene)
         self.physics = build_physics(self.scene, np.asarray(self.q0), self.config.geometry)
         self._noise = _rng_for(self.gscene.seed, 2) if self.config.noise_sigma > 0 else None
         self._capture: Capture | None = None
@@ -233,6 +243,7 @@ class SimRobot:
             q0=self.q0,
             grasp_task=GraspTask(self.config.task, dict(self.names)),
             sim_t0=self.physics.time,
+            renders0=self.camera.render_counts(),
         )
         if self.out_dir is not None:
             run.out_dir = self.out_dir / self.robot / task_id
@@ -254,7 +265,7 @@ class SimRobot:
             self._capture = Capture(
                 view=self.camera.render(self.scene, ee, self._noise),
                 scene=self.scene,
-                physics_state=self.physics.state(),
+                physics_state=self.physics.state() if self.video else None,
                 footprint=self.camera.footprint(ee),
                 q=self.physics.joint_angles(),
                 ee_pose=ee,
@@ -470,7 +481,7 @@ class SimRobot:
             view=cap.view,
             prob=prob,
             composition=comp,
-            physics_state=cap.physics_state,
+            physics_state=cap.physics_state or self.physics.state(),
             camera_footprint=cap.footprint,
             referent_id=None if run is None else run.referent_id,
             scene=cap.scene,
@@ -609,7 +620,18 @@ class SimRobot:
             states=run.states,
             sim_time_s=self.physics.time - run.sim_t0,
             wall_s=time.perf_counter() - run.t0 if wall_s is None else wall_s,
-            notes=[f"referent: {run.resolution.reason}"],
+            notes=[f"referent: {run.resolution.reason}", self._render_note(run)],
+        )
+
+    def _render_note(self, run: TaskRun) -> str:
+        cut, exact, bakes = (
+            a - b for a, b in zip(self.camera.render_counts(), run.renders0, strict=True)
+        )
+        if self.camera.planes is None:
+            return f"camera: {exact} frames rendered exactly (no baked plane for this camera)"
+        return (
+            f"camera: {cut} frames cut from the baked plane, {exact} rendered exactly, "
+            f"{bakes} bakes"
         )
 
     def finish(self, status: TaskStatus | None) -> dict[str, Any]:

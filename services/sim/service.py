@@ -171,6 +171,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--noise", type=float, default=0.0, help="camera sensor noise sigma (0..1 units; 0)"
     )
     parser.add_argument(
+        "--exact-render",
+        action="store_true",
+        help="draw every camera frame from scratch (7-15 ms) instead of cutting it from the "
+        "table plane baked once per arrangement of the objects (about 1 ms)",
+    )
+    parser.add_argument(
         "--camera-encoding",
         choices=("raw", "png"),
         default="raw",
@@ -220,7 +226,11 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
     obs = ObservabilitySettings.from_args(args)
     metrics = SimMetrics(instance)
     out = Path(args.out)
-    config = LoopConfig(control_period=args.control_period, noise_sigma=args.noise)
+    config = LoopConfig(
+        control_period=args.control_period,
+        noise_sigma=args.noise,
+        exact_render=args.exact_render,
+    )
     robots: dict[str, SimRobot] = {}
     for i, rid in enumerate(robot_ids(args.robots)):
         spec = scene_spec(args.scene, i)

@@ -134,6 +134,43 @@ def render_view(
             "these RenderEffects are random (noise, clutter or occluders): pass "
             "rng=np.random.default_rng(seed)"
         )
+    lit = render_linear(
+        scene,
+        camera,
+        (h, w),
+        metres_per_pixel=metres_per_pixel,
+        fov_deg=fov_deg,
+        effects=effects,
+        rng=rng,
+    )
+    return finish_view(lit, scene, camera, effects, rng)
+
+
+@dataclass(frozen=True, eq=False)
+class LinearView:
+    """A view before its image effects: linear float32 RGB, labels, and where it was taken."""
+
+    image: np.ndarray
+    labels: np.ndarray
+    parts: tuple[tuple[int, str], ...]
+    homography: np.ndarray
+    metres_per_pixel: float
+
+
+def render_linear(
+    scene: Scene,
+    camera: CameraPose,
+    size: tuple[int, int],
+    *,
+    metres_per_pixel: float | None = None,
+    fov_deg: float = DEFAULT_FOV_DEG,
+    effects: RenderEffects | None = None,
+    rng: np.random.Generator | None = None,
+) -> LinearView:
+    """The lit scene in camera pixels (clutter and occluders included), before the image
+    effects that :func:`finish_view` applies: the part a baked plane can share between cameras
+    (:mod:`services.world.render.plane`)."""
+    h, w = _check_size(size)
     hm = homography(camera, (h, w), metres_per_pixel, fov_deg)
     f = focal_px(camera, (h, w), metres_per_pixel, fov_deg)
     mpp = camera.height / f
@@ -175,6 +212,19 @@ def render_view(
     if effects is not None and effects.occluders:
         _occluders(img, labels, effects.occluders, rng)  # type: ignore[arg-type]
     img *= _illumination(scene, c)
+    return LinearView(img, labels, tuple(parts), hm, mpp)
+
+
+def finish_view(
+    lit: LinearView,
+    scene: Scene,
+    camera: CameraPose,
+    effects: RenderEffects | None = None,
+    rng: np.random.Generator | None = None,
+) -> View:
+    """Apply the image effects (white balance ... sensor noise, JPEG) and quantise to uint8.
+    ``lit.image`` is consumed (the effects work in place)."""
+    img = lit.image
     if effects is not None:
         img = _post(img, effects, rng)
     image = _to_uint8(img)
@@ -186,12 +236,12 @@ def render_view(
             image = np.ascontiguousarray(cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1])
     return View(
         image=image,
-        labels=labels,
-        parts=tuple(parts),
+        labels=lit.labels,
+        parts=lit.parts,
         object_ids=tuple(o.id for o in scene.objects),
         camera=camera,
-        metres_per_pixel=mpp,
-        homography=hm,
+        metres_per_pixel=lit.metres_per_pixel,
+        homography=lit.homography,
     )
 
 
