@@ -52,7 +52,11 @@ def test_registry_lists_variants_and_backbones() -> None:
     assert {"tabletop-tiny", "tabletop-micro", "ViT-B-16", "ViT-L-14"} <= set(names)
     # timm and ResNet towers have no per-block taps; they are not offered.
     assert not any("SigLIP" in n or n.startswith("RN") for n in names)
-    assert list_backbones(include_open_clip=False) == ["tabletop-micro", "tabletop-tiny"]
+    assert list_backbones(include_open_clip=False) == [
+        "tabletop-micro",
+        "tabletop-tiny",
+        "tabletop-tiny-conv",
+    ]
 
 
 def test_tabletop_tiny_is_small_and_short_context() -> None:

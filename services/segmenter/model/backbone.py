@@ -19,6 +19,7 @@ from open_clip.transformer import VisionTransformer
 from torch import nn
 from torch.utils.checkpoint import checkpoint
 
+from services.segmenter.model.blocks import ConvStem
 from services.segmenter.model.config import BackboneConfig
 from services.segmenter.model.weights import load_clip_weights
 
@@ -91,6 +92,15 @@ class ClipBackbone(nn.Module):
         self.clip = cls(**config.open_clip_kwargs())
         if not isinstance(self.clip.visual, VisionTransformer):
             raise ValueError(f"backbone {config.name!r} has no open_clip VisionTransformer")
+        if config.stem == "conv":
+            if pretrained is not None:
+                raise ValueError(
+                    f"backbone {config.name!r} has a conv stem, which CLIP weights do not fit "
+                    "(they hold a patchify conv1); train it from scratch, or use a backbone "
+                    "with the patch stem to load CLIP weights"
+                )
+            # Same output grid as conv1, so forward_tokens and every decoder are unchanged.
+            self.clip.visual.conv1 = ConvStem(config.width, config.patch_size)
         if pretrained is not None:
             # OpenAI's TorchScript release or an open_clip checkpoint; strict, never downloaded.
             load_clip_weights(self.clip, Path(pretrained), quick_gelu=config.quick_gelu)

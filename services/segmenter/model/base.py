@@ -112,4 +112,4 @@ class SegmentationModel(nn.Module):
 
     @property
     def device(self) -> torch.device:
-        return self.backbone.clip.visual.conv1.weight.device
+        return self.backbone.clip.visual.class_embedding.device  # every stem has it

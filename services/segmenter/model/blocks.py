@@ -52,6 +52,34 @@ class ResConvBlock(nn.Module):
         return self.act(y + self.skip(x))
 
 
+class ConvStem(nn.Sequential):
+    """Pixels to ViT tokens by 3x3 stride-2 convolutions instead of one patchify convolution.
+
+    ``log2(patch_size)`` layers halve the image each (channels ``width / 2**k`` up to ``width /
+    2``, BatchNorm, ReLU), then a 1x1 convolution to ``width``: the same ``(B, width, H / p,
+    W / p)`` grid as CLIP's ``conv1``, so the transformer after it is unchanged. Xiao et al.
+    (2021) found such a stem makes a ViT trained from scratch converge faster and less
+    sensitively to its optimiser settings; on a CPU budget that is the point.
+    """
+
+    def __init__(self, width: int, patch_size: int, in_channels: int = 3) -> None:
+        n = patch_size.bit_length() - 1
+        if patch_size < 4 or 1 << n != patch_size:
+            raise ValueError(f"ConvStem needs a power-of-two patch_size >= 4, got {patch_size}")
+        layers: list[nn.Module] = []
+        cin = in_channels
+        for k in range(n):
+            cout = max(8, width >> (n - k))
+            layers += [
+                nn.Conv2d(cin, cout, 3, stride=2, padding=1, bias=False),
+                nn.BatchNorm2d(cout),
+                nn.ReLU(inplace=True),
+            ]
+            cin = cout
+        layers.append(nn.Conv2d(cin, width, 1))
+        super().__init__(*layers)
+
+
 def upsample_to(x: torch.Tensor, size: Sequence[int], align_corners: bool = False) -> torch.Tensor:
     """Bilinear resize to ``size`` (a no-op when already there); ``align_corners=True`` is the
     official release's upsampling."""

@@ -26,7 +26,11 @@ from services.segmenter.model.blocks import SideFusion
 from services.segmenter.model.config import BackboneConfig
 from services.segmenter.model.registry import register_model
 
-_TINY = {"tabletop-tiny": {"ff_dim": 256}, "tabletop-micro": {"reduce_dim": 16, "ff_dim": 32}}
+_TINY = {
+    "tabletop-tiny": {"ff_dim": 256},
+    "tabletop-tiny-conv": {"ff_dim": 256},
+    "tabletop-micro": {"reduce_dim": 16, "ff_dim": 32},
+}
 
 
 @dataclass(frozen=True)

@@ -85,6 +85,7 @@ class CLIPUNetrConfig:
     CLIPUNetrConfig,
     backbone_defaults={
         "tabletop-tiny": {"widths": (8, 16, 32, 64)},
+        "tabletop-tiny-conv": {"widths": (8, 16, 32, 64)},
         "tabletop-micro": {"widths": (4, 8, 8, 16)},
     },
 )

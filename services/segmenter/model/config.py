@@ -50,9 +50,15 @@ class BackboneConfig:
     clip_kwargs: dict[str, Any] = field(default_factory=dict)
     mean: tuple[float, float, float] = OPENAI_MEAN
     std: tuple[float, float, float] = OPENAI_STD
+    stem: str = "patch"
+    """How pixels become tokens: ``patch`` is CLIP's one strided ``patch_size`` convolution;
+    ``conv`` a stack of 3x3 stride-2 convolutions to the same token grid (Xiao et al. 2021,
+    "Early convolutions help transformers see better"), for towers trained from scratch.
+    Everything after the stem is the same ViT, so the decoder and taps do not change."""
 
     # Keys of an open_clip model config that are not CLIP constructor arguments.
     _NON_CLIP_KEYS = ("embed_dim", "vision_cfg", "text_cfg", "quick_gelu", "custom_text")
+    STEMS = ("patch", "conv")
 
     def __post_init__(self) -> None:
         v = self.vision_cfg
@@ -66,6 +72,17 @@ class BackboneConfig:
             raise ValueError(
                 f"backbone {self.name!r}: Hugging Face text towers/tokenizers need a download; "
                 "use a CLIP config with open_clip's built-in BPE tokenizer"
+            )
+        if self.stem not in self.STEMS:
+            raise ValueError(
+                f"backbone {self.name!r}: stem must be one of {', '.join(self.STEMS)}, "
+                f"got {self.stem!r}"
+            )
+        p = self.patch_size
+        if self.stem == "conv" and (p < 4 or p & (p - 1)):
+            raise ValueError(
+                f"backbone {self.name!r}: a conv stem halves the image per layer, so "
+                f"patch_size must be a power of two >= 4, got {p}"
             )
         if self.image_size[0] % self.patch_size or self.image_size[1] % self.patch_size:
             raise ValueError(
@@ -130,6 +147,7 @@ class BackboneConfig:
             "clip_kwargs": copy.deepcopy(self.clip_kwargs),
             "mean": list(self.mean),
             "std": list(self.std),
+            **({"stem": self.stem} if self.stem != "patch" else {}),
         }
 
     @classmethod
@@ -139,7 +157,15 @@ class BackboneConfig:
         missing = [k for k in ("embed_dim", "vision_cfg", "text_cfg") if k not in data]
         if missing:
             raise ValueError(f"backbone config lacks {missing} (open_clip model-config schema)")
-        known = {"name", "mean", "std", "clip_kwargs", "preprocess_cfg", *cls._NON_CLIP_KEYS}
+        known = {
+            "name",
+            "mean",
+            "std",
+            "clip_kwargs",
+            "preprocess_cfg",
+            "stem",
+            *cls._NON_CLIP_KEYS,
+        }
         clip_kwargs = dict(data.get("clip_kwargs", {}))
         # Extra open_clip keys (e.g. init_logit_bias) are CLIP constructor arguments.
         clip_kwargs.update({k: v for k, v in data.items() if k not in known})
@@ -154,6 +180,7 @@ class BackboneConfig:
             clip_kwargs=clip_kwargs,
             mean=tuple(data.get("mean", pre.get("mean", OPENAI_MEAN))),
             std=tuple(data.get("std", pre.get("std", OPENAI_STD))),
+            stem=str(data.get("stem", "patch")),
         )
 
     @classmethod
