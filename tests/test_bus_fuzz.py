@@ -31,6 +31,7 @@ from services.bus.messages import Constraints, JointCommand, JointState, TaskSta
 from services.bus.runtime import LivelinessWatcher, publish
 from services.bus.session import BusSettings, open_session
 from services.cli import build_parser
+from services.launcher.deathsig import dying_with_this_process
 from services.launcher.demo import DEMO_SCENE
 
 pytestmark = [pytest.mark.timeout(240), pytest.mark.slow]
@@ -79,8 +80,8 @@ class Up:
         argv += ["--gateway-port", str(self.gport), "--out", str(out), "--oracle", "--no-auth"]
         argv += ["--scene", DEMO_SCENE, "--gateway-db", str(out / "gateway.sqlite3")]
         argv += ["--startup-timeout", "90", *up_flags()]
-        self.proc = subprocess.Popen(
-            argv,
+        self.proc = subprocess.Popen(  # dies with pytest, however pytest dies
+            dying_with_this_process(argv),
             stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT,
             text=True,

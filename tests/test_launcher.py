@@ -27,6 +27,7 @@ from services.cli import build_parser
 from services.composer.constraints import Heuristics
 from services.composer.tracking import ComposerCore
 from services.composer.wire import to_message
+from services.launcher.deathsig import dying_with_this_process
 from services.launcher.up import build_specs
 from services.segmenter.service import ActiveTasks, owned_robots
 from services.sim.oracle import FrameCache, oracle_key
@@ -185,8 +186,8 @@ def _up(tmp: Path, *extra: str) -> subprocess.Popen[str]:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     cmd = [sys.executable, "-m", "services", "up", "--port", str(port), "--out", str(tmp)]
-    return subprocess.Popen(
-        [*cmd, "--no-gateway", "--startup-timeout", "60", *extra],
+    return subprocess.Popen(  # dies with pytest, however pytest dies
+        dying_with_this_process([*cmd, "--no-gateway", "--startup-timeout", "60", *extra]),
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True,
     )  # fmt: skip
 

@@ -255,3 +255,44 @@ def test_children_die_with_the_supervisor_even_on_sigkill(tmp_path: Path) -> Non
             os.kill(pid, 0)
     finally:
         parent.kill()
+
+
+def test_a_command_behind_dying_with_this_process_dies_with_its_starter(tmp_path: Path) -> None:
+    """What the tests that start `up` use, so a pytest killed mid-run leaves no stack behind."""
+    if not sys.platform.startswith("linux"):
+        pytest.skip("parent-death signals are Linux-only")
+    import subprocess
+
+    from services.launcher.deathsig import dying_with_this_process
+
+    assert dying_with_this_process(["x"])[-1] == "x"
+    pidfile = tmp_path / "pid"
+    code = (
+        "import subprocess, sys, time\n"
+        "from services.launcher.deathsig import dying_with_this_process\n"
+        "p = subprocess.Popen(dying_with_this_process([sys.executable, '-c', "
+        "'import time; time.sleep(120)']))\n"
+        f"open({str(pidfile)!r}, 'w').write(str(p.pid))\n"
+        "time.sleep(120)\n"
+    )
+    parent = subprocess.Popen([PY, "-c", code], cwd=Path(__file__).resolve().parents[1])
+    try:
+        deadline = time.monotonic() + 20
+        while not (pidfile.exists() and pidfile.read_text()) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        pid = int(pidfile.read_text())
+        time.sleep(0.3)  # past the wrapper's prctl and exec
+        os.kill(pid, 0)  # alive
+        parent.kill()
+        parent.wait(5)
+        deadline = time.monotonic() + 5
+        while time.monotonic() < deadline:
+            try:
+                os.kill(pid, 0)
+            except ProcessLookupError:
+                break
+            time.sleep(0.02)
+        with pytest.raises(ProcessLookupError):
+            os.kill(pid, 0)
+    finally:
+        parent.kill()

@@ -43,6 +43,7 @@ from services.bus.messages import (
     decode,
     encode,
 )
+from services.launcher.deathsig import dying_with_this_process
 from services.launcher.demo import DEMO_SCENE
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(420)]
@@ -199,8 +200,12 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Up]:
            "--robots", "2", "--port", str(port), "--gateway-port", str(gport),
            "--out", str(out), "--startup-timeout", "120", "--rate-limit", "0",
            "--scene", DEMO_SCENE]  # fmt: skip
-    proc = subprocess.Popen(
-        cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True
+    proc = subprocess.Popen(  # dies with pytest, however pytest dies
+        dying_with_this_process(cmd),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        start_new_session=True,
     )
     lines: list[str] = []
 

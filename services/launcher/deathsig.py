@@ -20,6 +20,15 @@ import sys
 PR_SET_PDEATHSIG = 1
 
 
+def dying_with_this_process(argv: list[str]) -> list[str]:
+    """``argv`` behind this wrapper, so that it dies with the calling process (Linux only;
+    elsewhere ``argv`` unchanged). Call it, and start the command, from the thread that will
+    outlive the child: the signal fires when the forking thread exits."""
+    if not sys.platform.startswith("linux"):
+        return list(argv)
+    return [sys.executable, os.path.abspath(__file__), str(os.getpid()), *argv]
+
+
 def main(argv: list[str]) -> int:
     if len(argv) < 3:
         print("usage: deathsig.py PARENT_PID CMD [ARGS...]", file=sys.stderr)
