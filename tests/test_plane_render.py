@@ -150,6 +150,23 @@ def test_the_cache_never_shows_objects_where_they_were() -> None:
     np.testing.assert_array_equal(view.image, render_view(r.scene, pose, cam.size, **kw).image)
 
 
+def test_a_table_too_big_to_bake_is_rendered_exactly() -> None:
+    r = _robot(0)
+    cam = r.camera
+    big = Scene(table=dataclasses.replace(r.scene.table, width=8.0), lighting=r.scene.lighting,
+                objects=r.scene.objects)  # fmt: skip
+    with pytest.raises(ValueError, match="over 4096 pixels a side"):
+        bake_plane(big, cam.metres_per_pixel())
+    cache = PlaneCache(cam.metres_per_pixel(), settle=1)
+    cache.prime(big)
+    pose = _poses(r, 1, 0)[0]
+    for _ in range(3):
+        view = cache.render(big, pose, cam.size, fov_deg=cam.mount.fov_deg)
+    want = render_view(big, pose, cam.size, fov_deg=cam.mount.fov_deg)
+    np.testing.assert_array_equal(view.image, want.image)
+    assert (cache.bakes, cache.hits, cache.exact) == (0, 0, 3)
+
+
 def test_an_exact_or_tilted_camera_draws_every_frame() -> None:
     r = _robot(0)
     ee = np.asarray(r.capture().ee_pose)

@@ -170,6 +170,7 @@ class PlaneCache:
         self.plane: BakedPlane | None = None
         self._last: Scene | None = None
         self._still = 0
+        self._unbakeable: object = None
         self.hits = 0
         self.exact = 0
         self.bakes = 0
@@ -177,9 +178,14 @@ class PlaneCache:
     def prime(self, scene: Scene) -> None:
         """Bake ``scene`` now unless it is the baked one (an episode's start, before its first
         frame is due)."""
-        if self._holds(scene):
+        if self._holds(scene) or scene.table == self._unbakeable:
             return
-        self.plane = bake_plane(scene, self.metres_per_pixel, self.margin)
+        try:
+            self.plane = bake_plane(scene, self.metres_per_pixel, self.margin)
+        except ValueError:
+            # A table too big for one plane image at this scale: render it exactly.
+            self.plane, self._unbakeable = None, scene.table
+            return
         self.bakes += 1
         self._last, self._still = scene, self.settle
 
