@@ -231,37 +231,14 @@ def test_children_die_with_the_supervisor_even_on_sigkill(tmp_path: Path) -> Non
         f"open({str(pidfile)!r}, 'w').write(str(sup.pid('c')))\n"
         "time.sleep(120)\n"
     )
-    import subprocess
 
-    parent = subprocess.Popen([PY, "-c", code], cwd=Path(__file__).resolve().parents[1])
-    try:
-        deadline = time.monotonic() + 20
-        while not (pidfile.exists() and pidfile.read_text()) and time.monotonic() < deadline:
-            time.sleep(0.05)
-        pid = int(pidfile.read_text())
-        os.kill(pid, 0)  # alive
-        parent.kill()
-        parent.wait(5)
-        deadline = time.monotonic() + 5
-        while time.monotonic() < deadline:
-            try:
-                os.kill(pid, 0)
-            except ProcessLookupError:
-                break
-            with contextlib.suppress(ChildProcessError):
-                os.waitpid(pid, os.WNOHANG)
-            time.sleep(0.02)
-        with pytest.raises(ProcessLookupError):
-            os.kill(pid, 0)
-    finally:
-        parent.kill()
+    _child_dies_with_its_killed_parent(code, pidfile)
 
 
 def test_a_command_behind_dying_with_this_process_dies_with_its_starter(tmp_path: Path) -> None:
     """What the tests that start `up` use, so a pytest killed mid-run leaves no stack behind."""
     if not sys.platform.startswith("linux"):
         pytest.skip("parent-death signals are Linux-only")
-    import subprocess
 
     from services.launcher.deathsig import dying_with_this_process
 
@@ -275,13 +252,21 @@ def test_a_command_behind_dying_with_this_process_dies_with_its_starter(tmp_path
         f"open({str(pidfile)!r}, 'w').write(str(p.pid))\n"
         "time.sleep(120)\n"
     )
+    _child_dies_with_its_killed_parent(code, pidfile, settle_s=0.3)  # past prctl and exec
+
+
+def _child_dies_with_its_killed_parent(code: str, pidfile: Path, settle_s: float = 0.0) -> None:
+    """Run ``code`` (which starts a child and writes its pid to ``pidfile``), SIGKILL it, and
+    check that the child is gone within 5 s."""
+    import subprocess
+
     parent = subprocess.Popen([PY, "-c", code], cwd=Path(__file__).resolve().parents[1])
     try:
         deadline = time.monotonic() + 20
         while not (pidfile.exists() and pidfile.read_text()) and time.monotonic() < deadline:
             time.sleep(0.05)
         pid = int(pidfile.read_text())
-        time.sleep(0.3)  # past the wrapper's prctl and exec
+        time.sleep(settle_s)
         os.kill(pid, 0)  # alive
         parent.kill()
         parent.wait(5)
@@ -291,6 +276,8 @@ def test_a_command_behind_dying_with_this_process_dies_with_its_starter(tmp_path
                 os.kill(pid, 0)
             except ProcessLookupError:
                 break
+            with contextlib.suppress(ChildProcessError):
+                os.waitpid(pid, os.WNOHANG)
             time.sleep(0.02)
         with pytest.raises(ProcessLookupError):
             os.kill(pid, 0)

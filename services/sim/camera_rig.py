@@ -156,21 +156,10 @@ class EyeInHandCamera:
         """What the camera sees with the gripper at ``ee_pose``: image + visible masks."""
         if self.effects is not None and rng is None:
             raise ValueError("a noisy camera needs rng=np.random.default_rng(seed) to render")
-        if self.planes is not None:
-            return self.planes.render(
-                scene,
-                self.pose(ee_pose),
-                self.size,
-                fov_deg=self.mount.fov_deg,
-                effects=self.effects,
-                rng=rng,
-            )
-        self._exact_renders += 1
-        return render_view(
-            scene,
-            self.pose(ee_pose),
-            self.size,
-            fov_deg=self.mount.fov_deg,
-            effects=self.effects,
-            rng=rng,
+        draw = render_view if self.planes is None else self.planes.render
+        if self.planes is None:
+            self._exact_renders += 1
+        pose = self.pose(ee_pose)
+        return draw(
+            scene, pose, self.size, fov_deg=self.mount.fov_deg, effects=self.effects, rng=rng
         )
