@@ -108,7 +108,7 @@ def carry_directions(
 class Capture:
     """One rendered state: what a camera frame showed, kept for the oracle and the video.
 
-    ``physics_state`` (the top view's snapshot) is taken only by a robot that records video:
+    ``physics_state`` (the top view's snapshot) is taken only while a task records video:
     at 30 Hz for several robots it was a tenth of the sim's time, for frames nobody drew."""
 
     view: View
@@ -265,12 +265,16 @@ class SimRobot:
             self._capture = Capture(
                 view=self.camera.render(self.scene, ee, self._noise),
                 scene=self.scene,
-                physics_state=self.physics.state() if self.video else None,
+                physics_state=self.physics.state() if self._recording else None,
                 footprint=self.camera.footprint(ee),
                 q=self.physics.joint_angles(),
                 ee_pose=ee,
             )
         return self._capture
+
+    @property
+    def _recording(self) -> bool:
+        return self.run is not None and self.run.recorder is not None
 
     def joint_state(self, frame_id: int, stamp_ns: int) -> JointState:
         p = self.physics
@@ -481,6 +485,8 @@ class SimRobot:
             view=cap.view,
             prob=prob,
             composition=comp,
+            # None only for a capture taken before a recorder was attached; a cached capture
+            # is dropped whenever anything moves, so the state now is the state it showed.
             physics_state=cap.physics_state or self.physics.state(),
             camera_footprint=cap.footprint,
             referent_id=None if run is None else run.referent_id,

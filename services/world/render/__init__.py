@@ -215,25 +215,7 @@ def render_linear(
     return LinearView(img, labels, tuple(parts), hm, mpp)
 
 
-def finish_view(
-    lit: LinearView,
-    scene: Scene,
-    camera: CameraPose,
-    effects: RenderEffects | None = None,
-    rng: np.random.Generator | None = None,
-) -> View:
-    """Apply the image effects (white balance ... sensor noise, JPEG) and quantise to uint8.
-    ``lit.image`` is consumed (the effects work in place)."""
-    img = lit.image
-    if effects is not None:
-        img = _post(img, effects, rng)
-    image = _to_uint8(img)
-    if effects is not None and effects.jpeg_quality:
-        ok, buf = cv2.imencode(
-            ".jpg", image[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, effects.jpeg_quality]
-        )
-        if ok:
-            image = np.ascontiguousarray(cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1])
+def _view(image: np.ndarray, lit: LinearView, scene: Scene, camera: CameraPose) -> View:
     return View(
         image=image,
         labels=lit.labels,
@@ -243,6 +225,31 @@ def finish_view(
         metres_per_pixel=lit.metres_per_pixel,
         homography=lit.homography,
     )
+
+
+def finish_view(
+    lit: LinearView,
+    scene: Scene,
+    camera: CameraPose,
+    effects: RenderEffects | None = None,
+    rng: np.random.Generator | None = None,
+) -> View:
+    """Apply the image effects (white balance ... sensor noise, JPEG) and quantise to uint8.
+    ``lit.image`` is consumed (the effects work in place). A uint8 image without effects is
+    already final (a cut from a quantised plane) and is passed through."""
+    img = lit.image
+    if effects is None and img.dtype == np.uint8:
+        return _view(img, lit, scene, camera)
+    if effects is not None:
+        img = _post(img, effects, rng)
+    image = _to_uint8(img)
+    if effects is not None and effects.jpeg_quality:
+        ok, buf = cv2.imencode(
+            ".jpg", image[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, effects.jpeg_quality]
+        )
+        if ok:
+            image = np.ascontiguousarray(cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1])
+    return _view(image, lit, scene, camera)
 
 
 def sample_camera(

@@ -97,8 +97,12 @@ def plane_compatible(
     straight down, at that ground scale (to 1e-9 relative)."""
     if camera.pitch != 0.0 or camera.roll != 0.0:
         return False
-    mpp = camera.height / focal_px(camera, size, None, fov_deg)
-    return abs(mpp - metres_per_pixel) <= 1e-9 * metres_per_pixel
+    return abs(_ground_scale(camera, size, fov_deg) - metres_per_pixel) <= 1e-9 * metres_per_pixel
+
+
+def _ground_scale(camera: CameraPose, size: tuple[int, int], fov_deg: float) -> float:
+    """Metres per pixel at the principal point, as ``render_linear`` derives it."""
+    return camera.height / focal_px(camera, size, None, fov_deg)
 
 
 def view_from_plane(
@@ -143,11 +147,7 @@ def view_from_plane(
         flags=cv2.INTER_NEAREST | flags,
         borderMode=cv2.BORDER_REPLICATE,
     )
-    mpp = camera.height / focal_px(camera, (h, w), None, fov_deg)
-    if effects is None:
-        objects = tuple(o.id for o in plane.scene.objects)
-        return View(img, labels, plane.lit.parts, objects, camera, mpp, hm)
-    lit = LinearView(img, labels, plane.lit.parts, hm, mpp)
+    lit = LinearView(img, labels, plane.lit.parts, hm, _ground_scale(camera, (h, w), fov_deg))
     return finish_view(lit, plane.scene, camera, effects, rng)
 
 
@@ -156,9 +156,9 @@ class PlaneCache:
 
     A scene that differs from the baked one is rendered exactly; once the same scene has been
     asked for ``settle`` times in a row (the objects came to rest), it is baked anew. So a push
-    or a carry costs exact renders while things move, and one bake (about 0.15-0.3 s for a
-    0.9 x 0.6 m table) when they stop, never a bake per frame. ``hits``, ``exact`` and
-    ``bakes`` count what happened.
+    or a carry costs exact renders while things move, and one bake (about 30 ms for a 0.9 x
+    0.6 m table, ``bench/render.py``) when they stop, never a bake per frame. ``hits``,
+    ``exact`` and ``bakes`` count what happened.
     """
 
     def __init__(self, metres_per_pixel: float, settle: int = 3, margin: float = 0.3) -> None:
