@@ -23,6 +23,12 @@ def _train(args: argparse.Namespace) -> int:
     return run_train_command(args)
 
 
+def _train_text(args: argparse.Namespace) -> int:
+    from services.segmenter.train.paraphrase import run_train_text_command
+
+    return run_train_text_command(args)
+
+
 def _evaluate(args: argparse.Namespace) -> int:
     from services.segmenter.evaluate import run_evaluate_command
 
@@ -94,6 +100,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_segment)
 
     _register_train(sub)
+    _register_train_text(sub)
     _register_evaluate(sub)
 
     p = sub.add_parser(
@@ -212,6 +219,50 @@ def _register_train(sub: argparse._SubParsersAction) -> None:
         help="hold the image tower fixed (with --finetune only the text tower trains)",
     )
     p.set_defaults(func=_train)
+
+
+def _register_train_text(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "train-text",
+        help="teach a trained model's text tower new wordings (paraphrase matching, no images)",
+        description=(
+            "Fine-tune only the text tower of a checkpoint so that other wordings of a referent "
+            "(commands, politeness, synonyms, uses, typos: the rich grammar's training pool) "
+            "land on the embedding its template prompts already have, while the templates keep "
+            "theirs. The image tower and decoder are untouched, so the model still does what it "
+            "did with templates. Renders nothing; minutes on a CPU. Prints, and writes to "
+            "OUT/paraphrase.json, how far held-out wordings (never trained on) lie from their "
+            "referent before and after. Score the result with `promptservo evaluate --data "
+            "workspace:...,wording=heldout`."
+        ),
+    )
+    p.add_argument("--checkpoint", default=None, help="checkpoint folder (default: shipped)")
+    p.add_argument("--out", required=True, help="folder for the new checkpoint")
+    p.add_argument("--steps", type=int, default=2000, help="optimiser steps (2000)")
+    p.add_argument("--batch-size", type=int, default=256, help="wordings per step (256)")
+    p.add_argument("--lr", type=float, default=3e-4, help="peak learning rate, one-cycle (3e-4)")
+    p.add_argument(
+        "--pool", type=int, default=16384, help="training wordings drawn from random scenes (16384)"
+    )
+    p.add_argument(
+        "--heldout", type=int, default=2048, help="held-out wordings scored before/after (2048)"
+    )
+    p.add_argument(
+        "--temperature", type=float, default=0.1, help="InfoNCE temperature of the contrast (0.1)"
+    )
+    p.add_argument(
+        "--contrast-weight", type=float, default=0.2, help="weight of the contrastive term (0.2)"
+    )
+    p.add_argument(
+        "--anchor-weight",
+        type=float,
+        default=1.0,
+        help="weight of keeping template embeddings where they were (1.0)",
+    )
+    p.add_argument("--seed", type=int, default=0, help="seed of the wordings and batches (0)")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_train_text)
 
 
 def _register_evaluate(sub: argparse._SubParsersAction) -> None:

@@ -33,19 +33,42 @@ class GraspCase:
     seed: int
     scene: GraspScene
     target_id: int
+    visible: frozenset[int] = frozenset()  # the objects of the start view
 
     @property
     def target_kind(self) -> str:
         return self.scene.scene.object(self.target_id).kind
 
     def prompt(self, wording: str = "template") -> str:
-        """The case's prompt: the catalogue's template for its referent, or ``wording`` as a
-        format with ``{noun}``, ``{colour}`` and ``{kind}`` (e.g. ``"grab the {noun}"``)."""
+        """The case's prompt: the catalogue's template for its referent, ``"heldout"`` for a
+        wording from the rich grammar's held-out pool (drawn by the seed, never trained on),
+        or ``wording`` as a format with ``{noun}``, ``{colour}`` and ``{kind}`` (e.g.
+        ``"grab the {noun}"``)."""
         obj = self.scene.scene.object(self.target_id)
         if wording == "template":
             return prompt_for_target(obj.kind, obj.colour)
+        if wording == "heldout":
+            return self._heldout_prompt()
         k = KINDS[obj.kind]
         return wording.format(noun=k.noun, colour=obj.colour, kind=obj.kind)
+
+    def _heldout_prompt(self) -> str:
+        """An object-oriented held-out wording that singles the referent out among the objects
+        of the start view (the test protocol's decoration)."""
+        from services.world import grammar as G
+        from services.world.rich_prompts import rich_object_prompt
+
+        scene = self.scene.scene
+        obj = scene.object(self.target_id)
+        seen = set(self.visible) or None
+        rng = _rng_for(self.seed, 7)
+        for _ in range(8):
+            got = rich_object_prompt(
+                obj, scene, rng, wording="heldout", visible=seen, deco=G.TEST_DECORATION
+            )
+            if got is not None:
+                return got
+        raise ValueError(f"seed {self.seed}: no held-out wording singles out the referent")
 
 
 def grasp_case(seed: int, geometry: ArmGeometry | None = None) -> GraspCase:
@@ -59,7 +82,7 @@ def grasp_case(seed: int, geometry: ArmGeometry | None = None) -> GraspCase:
     ids = [i for i in gs.graspable_ids(g) if i in seen]
     if not ids:  # sample_grasp_scene places only graspable objects, three or more in view
         raise RuntimeError(f"seed {seed}: the start view shows no graspable object")
-    return GraspCase(seed, gs, ids[int(_rng_for(seed, 3).integers(len(ids)))])
+    return GraspCase(seed, gs, ids[int(_rng_for(seed, 3).integers(len(ids)))], frozenset(seen))
 
 
 def grasp_cases(n: int, seed0: int = 0) -> Iterable[GraspCase]:

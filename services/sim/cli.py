@@ -168,9 +168,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     b.add_argument(
         "--wording",
         default="template",
-        metavar="template|FORMAT",
-        help="the prompt of each case: the catalogue's template ('the yellow banana'), or a "
-        "format with {noun}, {colour} and {kind}, e.g. 'grab the {colour} {noun} please'",
+        metavar="template|heldout|FORMAT",
+        help="the prompt of each case: the catalogue's template ('the yellow banana'), "
+        "'heldout' (a wording from the prompt grammar's held-out pool, drawn by the seed, "
+        "which training never saw), or a format with {noun}, {colour} and {kind}, e.g. "
+        "'grab the {colour} {noun} please'",
     )
     _loop_arguments(b)
     b.add_argument("--quiet", action="store_true", help="no progress bar")

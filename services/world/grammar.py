@@ -398,6 +398,8 @@ class Decoration:
 
 
 TRAIN_DECORATION = Decoration()
+TEST_DECORATION = Decoration(p_prefix=0.4, p_suffix=0.2, p_typo=0.0, p_punct=0.5)
+"""The held-out test protocol's decoration: more politeness, no typos (wording is tested)."""
 
 
 def decorate(

@@ -320,7 +320,7 @@ def heldout_test_prompt_samples(
         vis = [p for p in parts if part_px.get((o.id, p), 0) > 0]
         parts = vis or parts
     part = parts[int(rng.integers(len(parts)))]
-    deco = G.Decoration(p_prefix=0.4, p_suffix=0.2, p_typo=0.0, p_punct=0.5)
+    deco = G.TEST_DECORATION
     op = rich_object_prompt(o, scene, rng, wording="heldout", visible=seen, deco=deco)
     ap = rich_part_prompt(o, part, scene, rng, wording="heldout", visible=seen, deco=deco)
     if op is None or ap is None:
