@@ -14,9 +14,11 @@ from services.segmenter import build_model
 from services.segmenter.checkpoint import load_checkpoint, save_checkpoint
 from services.segmenter.train.paraphrase import (
     contrastive_loss,
+    find_null_embedding,
     match_paraphrases,
     referent_targets,
     relative_error,
+    sample_absent_wordings,
     sample_paraphrases,
 )
 from services.segmenter.train.text_warmup import ReferentVocab, text_tower_parameters
@@ -153,3 +155,67 @@ def test_sim_batch_runs_heldout_wordings(capsys) -> None:
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert out["wording"] == "heldout" and out["n"] == 1
     assert out["runs"][0]["prompt"] == grasp_case(8).prompt("heldout")
+
+
+def test_absent_wordings_name_only_things_outside_the_catalogue() -> None:
+    from services.world.catalogue import KINDS
+    from services.world.prompts import OBJECT_TEMPLATES
+
+    a = sample_absent_wordings(200, seed=1)
+    assert a == sample_absent_wordings(200, seed=1) and len(set(a)) > 100
+    train_nouns, held_nouns = G.ABSENT_NOUNS["train"], G.ABSENT_NOUNS["heldout"]
+    names = {n for k in KINDS.values() for n in k.nouns}
+    for text in a:
+        low = text.lower()
+        assert not any(f" {n}" in f" {low}" for n in names if len(n) > 3), text
+        assert not any(n in low for n in held_nouns if n not in train_nouns), text
+    # half of them in the base templates, which is how the absent-object test prompts read
+    starts = {t.split("{")[0] for t in OBJECT_TEMPLATES if t.split("{")[0]}
+    assert sum(any(t.startswith(s) for s in starts) for t in a[::2]) > 60
+    held = sample_absent_wordings(100, seed=1, wording="heldout")
+    # (a typo may hit the noun in the grammar's decorated half)
+    assert sum(any(n in t.lower() for n in held_nouns) for t in held) >= 85
+
+
+def test_a_null_embedding_empties_the_map_on_views_it_was_not_fitted_on() -> None:
+    # A random micro decoder barely reads its text, so this needs a trained one: the shipped.
+    import numpy as np
+
+    from services.segmenter.data.spec import open_dataset
+    from services.segmenter.inference import DEFAULT_MODEL_DIR
+
+    torch.manual_seed(0)
+    model = load_checkpoint(DEFAULT_MODEL_DIR)
+    for p in model.parameters():
+        p.requires_grad_(False)
+    data = open_dataset("workspace:seed=3,n=8,size=64", train=True, progress=False)  # fast
+    order = [0, 2, 3, 4, 6, 7, 1, 5]  # held back last: views 1 and 5, a utensil in each
+    x = torch.from_numpy(np.stack([data[i].image for i in order])).permute(0, 3, 1, 2) / 255
+    x = (x - torch.tensor(model.config.mean).view(1, 3, 1, 1)) / torch.tensor(
+        model.config.std
+    ).view(1, 3, 1, 1)
+    assert data[1].prompt == "look at the kitchen utensil"
+    init = model.encode_text(model.tokenize([data[1].prompt]))[0]
+    before = model(x[6:], text_embedding=init.expand(2, -1))[-1].amax()  # probabilities
+    null = find_null_embedding(model, x, init, steps=40, batch_size=6)
+    assert float(before) > 0.9  # the start draws the utensil
+    assert null.embedding.shape == init.shape and null.empty_fraction == 1.0
+    assert null.max_probability < 0.05
+    after = model(x[6:], text_embedding=null.embedding.expand(2, -1))[-1].amax()
+    assert float(after) == pytest.approx(null.max_probability, abs=1e-5)
+    with pytest.raises(ValueError, match="at least 4 views"):
+        find_null_embedding(model, x[:3], init)
+
+
+def test_matching_with_a_null_pulls_absent_wordings_onto_it() -> None:
+    torch.manual_seed(0)
+    model = build_model("clipunetr", "tabletop-micro", input_size=32)
+    null = torch.randn(model.backbone.embed_dim) * 3
+    result = match_paraphrases(model, steps=60, batch_size=64, lr=3e-3, pool_size=128,
+                               heldout_size=64, null=null, absent_size=128,
+                               progress=False)  # fmt: skip
+    assert result.before.absent_to_null is not None and result.after.absent_to_null is not None
+    assert result.after.absent_to_null < 0.75 * result.before.absent_to_null
+    plain = match_paraphrases(model, steps=1, batch_size=8, pool_size=16, heldout_size=8,
+                              progress=False)  # fmt: skip
+    assert plain.after.absent_to_null is None

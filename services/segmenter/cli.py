@@ -224,13 +224,15 @@ def _register_train(sub: argparse._SubParsersAction) -> None:
 def _register_train_text(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "train-text",
-        help="teach a trained model's text tower new wordings (paraphrase matching, no images)",
+        help="teach a trained model's text tower new wordings (paraphrase matching), and with "
+        "--absent-null to draw nothing for things outside the catalogue",
         description=(
             "Fine-tune only the text tower of a checkpoint so that other wordings of a referent "
             "(commands, politeness, synonyms, uses, typos: the rich grammar's training pool) "
             "land on the embedding its template prompts already have, while the templates keep "
             "theirs. The image tower and decoder are untouched, so the model still does what it "
-            "did with templates. Renders nothing; minutes on a CPU. Prints, and writes to "
+            "did with templates. Minutes on a CPU (no images, except the few views --absent-null "
+            "renders to fit its null embedding). Prints, and writes to "
             "OUT/paraphrase.json, how far held-out wordings (never trained on) lie from their "
             "referent before and after. Score the result with `promptservo evaluate --data "
             "workspace:...,wording=heldout`."
@@ -258,6 +260,18 @@ def _register_train_text(sub: argparse._SubParsersAction) -> None:
         type=float,
         default=1.0,
         help="weight of keeping template embeddings where they were (1.0)",
+    )
+    p.add_argument(
+        "--absent-null",
+        action="store_true",
+        help="also teach prompts about things outside the catalogue ('the laptop') to land on a "
+        "null embedding, one fitted first so that the decoder draws nothing on rendered views",
+    )
+    p.add_argument(
+        "--null-views", type=int, default=64, help="views rendered to fit the null embedding (64)"
+    )
+    p.add_argument(
+        "--absent-weight", type=float, default=1.0, help="weight of the absent-object term (1.0)"
     )
     p.add_argument("--seed", type=int, default=0, help="seed of the wordings and batches (0)")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")

@@ -227,6 +227,26 @@ def rich_part_prompt(
     return G.decorate(core, rng, wording, deco)
 
 
+def outside_catalogue_prompt(
+    rng: np.random.Generator, *, wording: G.Wording = "train", templates: bool = False
+) -> str:
+    """A prompt for a thing outside the catalogue ("grab the laptop", "the handle of the
+    kettle"), so absent from every scene: in the grammar's frames, decorated, or with
+    ``templates`` in the base object templates, as the absent-object test prompts are."""
+    noun = G.choice(rng, G.ABSENT_NOUNS[wording])
+    plural = noun.endswith("s") and noun not in ("glasses",)
+    if templates:
+        return _fill_object(G.choice(rng, OBJECT_TEMPLATES), Description(noun, (), plural))
+    if rng.random() < 0.75:
+        core = G.choice(rng, G.OBJECT_FRAMES[wording]).format(
+            the=f"the {noun}", a=_article(noun, plural), desc=noun
+        )
+    else:
+        frames = G.PART_FRAMES[wording]
+        core = _fill_part(G.choice(rng, frames), noun, plural, G.choice(rng, ("handle", "top")))
+    return G.decorate(core, rng, wording)
+
+
 def absent_prompt(
     scene: Scene, rng: np.random.Generator, *, wording: G.Wording = "train"
 ) -> str | None:
@@ -235,16 +255,7 @@ def absent_prompt(
     has ("the green apple" beside a red one); ``None`` if none fits."""
     r = rng.random()
     if r < 0.4:
-        noun = G.choice(rng, G.ABSENT_NOUNS[wording])
-        plural = noun.endswith("s") and noun not in ("glasses",)
-        if rng.random() < 0.75:
-            core = G.choice(rng, G.OBJECT_FRAMES[wording]).format(
-                the=f"the {noun}", a=_article(noun, plural), desc=noun
-            )
-        else:
-            frames = G.PART_FRAMES[wording]
-            core = _fill_part(G.choice(rng, frames), noun, plural, G.choice(rng, ("handle", "top")))
-        return G.decorate(core, rng, wording)
+        return outside_catalogue_prompt(rng, wording=wording)
     kinds = list(KINDS)
     for _ in range(8):
         kind = KINDS[kinds[int(rng.integers(len(kinds)))]]

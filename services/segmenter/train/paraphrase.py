@@ -21,6 +21,10 @@ tower, trained on rich-grammar wordings (training pool only, :mod:`services.worl
 - **anchor**: template prompts (and the base negatives) keep the teacher's embedding, so what
   the model did with templates it still does.
 
+With a *null* embedding (:func:`find_null_embedding`: one the decoder answers with an empty map
+on every view), prompts about things outside the catalogue ("the laptop") also regress onto it,
+so that the servo is not sent after a false mask.
+
 The held-out pool of the grammar is never trained on; :func:`paraphrase_scores` reports it.
 """
 
@@ -102,6 +106,75 @@ def sample_paraphrases(
     return out
 
 
+def sample_absent_wordings(n: int, seed: int, *, wording: str = "train") -> list[str]:
+    """``n`` prompts for things outside the catalogue (absent from every scene), half in the
+    base object templates and half in the rich grammar's ``wording`` pool."""
+    from services.world import grammar as G
+    from services.world.rich_prompts import outside_catalogue_prompt
+
+    G.check_wording(wording)  # type: ignore[arg-type]
+    rng = np.random.default_rng([0xAB5E, seed])
+    return [
+        outside_catalogue_prompt(rng, wording=wording, templates=i % 2 == 0)  # type: ignore[arg-type]
+        for i in range(n)
+    ]
+
+
+@dataclass(frozen=True)
+class NullEmbedding:
+    """A text embedding for which the decoder draws nothing, on views it was not fitted on."""
+
+    embedding: torch.Tensor  # (E,)
+    empty_fraction: float  # held-out views whose map stays below 0.5 everywhere
+    max_probability: float  # the highest pixel over those views
+
+
+def find_null_embedding(
+    model: nn.Module,
+    images: torch.Tensor,
+    init: torch.Tensor,
+    *,
+    steps: int = 120,
+    lr: float = 0.05,
+    batch_size: int = 16,
+    seed: int = 0,
+) -> NullEmbedding:
+    """Fit one embedding that makes ``model``'s decoder output an empty map on ``images``
+    (CLIP-normalised, (N, 3, H, W)); the last quarter of the views only scores it.
+
+    Why: the decoder was trained to draw empty maps for negatives, but no text embedding
+    the tower produces is one it answers with "nothing" everywhere. This finds one, so that
+    prompts about things outside the catalogue can be taught to land on it.
+    """
+    if images.shape[0] < 4:
+        raise ValueError(
+            f"need at least 4 views to fit and score a null embedding, got {images.shape[0]}"
+        )
+    device = next(model.parameters()).device
+    images = images.to(device)
+    n_fit = images.shape[0] - images.shape[0] // 4
+    grid = model.backbone.grid_for(images.shape[2], images.shape[3])  # type: ignore[attr-defined]
+    with torch.no_grad():
+        feats = model.backbone.forward_tokens(images, model.taps)  # type: ignore[attr-defined]
+    e = init.detach().clone().float().to(device).reshape(1, -1).requires_grad_(True)
+    opt = torch.optim.Adam([e], lr=lr)
+    gen = torch.Generator().manual_seed(seed)
+    for _ in range(steps):
+        idx = torch.randint(n_fit, (min(batch_size, n_fit),), generator=gen).to(device)
+        logits = model.decode(images[idx], [f[idx] for f in feats], grid, e.expand(len(idx), -1))  # type: ignore[attr-defined]
+        loss = sum(F.softplus(lg).mean() for lg in logits)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()  # type: ignore[union-attr]
+        opt.step()
+    with torch.no_grad():
+        rest = slice(n_fit, None)
+        out = model.decode(
+            images[rest], [f[rest] for f in feats], grid, e.expand(images.shape[0] - n_fit, -1)
+        )  # type: ignore[attr-defined]
+        peak = torch.sigmoid(out[-1]).amax(dim=(1, 2, 3))
+    return NullEmbedding(e.detach()[0], float((peak < 0.5).float().mean()), float(peak.max()))
+
+
 def _embed(
     clip: nn.Module, tokenize: Tokenize, prompts: Sequence[str], batch: int = 1024
 ) -> torch.Tensor:
@@ -155,6 +228,7 @@ class ParaphraseScores:
     relative_error: float  # mean over wordings of |e - target|^2 / |target|^2
     top1: float  # nearest target (cosine, among distinct referents of the pool) is its own
     template_drift: float  # mean relative error of templates against the teacher's embedding
+    absent_to_null: float | None = None  # held-out absent wordings: relative error to the null
 
 
 @torch.no_grad()
@@ -164,6 +238,8 @@ def paraphrase_scores(
     items: Sequence[ParaphraseItem],
     targets: torch.Tensor,
     table: dict[str, torch.Tensor],
+    absent: Sequence[str] = (),
+    null: torch.Tensor | None = None,
 ) -> ParaphraseScores:
     was = clip.training
     clip.eval()
@@ -179,9 +255,13 @@ def paraphrase_scores(
         texts = sorted(table)[:: max(1, len(table) // 2048)]
         t_emb = _embed(clip, tokenize, texts)
         drift = float(relative_error(t_emb, torch.stack([table[t] for t in texts])).mean())
+        to_null = None
+        if null is not None and absent:
+            a = _embed(clip, tokenize, absent)
+            to_null = float(relative_error(a, null.to(a).expand_as(a)).mean())
     finally:
         clip.train(was)
-    return ParaphraseScores(len(items), err, top1, drift)
+    return ParaphraseScores(len(items), err, top1, drift, to_null)
 
 
 @dataclass(frozen=True)
@@ -204,12 +284,17 @@ def match_paraphrases(
     temperature: float = 0.1,
     contrast_weight: float = 0.2,
     anchor_weight: float = 1.0,
+    null: torch.Tensor | None = None,
+    absent_size: int = 4096,
+    absent_weight: float = 1.0,
     seed: int = 0,
     progress: bool = True,
 ) -> ParaphraseResult:
     """Train ``model.backbone``'s text tower for ``steps`` steps as the module docstring says.
 
     Only text-tower parameters change (whatever their ``requires_grad``, restored afterwards).
+    With ``null`` (:func:`find_null_embedding`), prompts about things outside the catalogue
+    (training pool) also regress onto it, weighted by ``absent_weight``.
     """
     from tqdm.auto import tqdm
 
@@ -225,7 +310,15 @@ def match_paraphrases(
     held = sample_paraphrases(heldout_size, seed + 1_000_003, wording="heldout", vocab=vocab)
     targets, table = referent_targets(clip, tokenize, train)
     h_targets, h_table = referent_targets(clip, tokenize, held)
-    before = paraphrase_scores(clip, tokenize, held, h_targets, h_table)
+    absent_tok = None
+    held_absent: list[str] = []
+    if null is not None:
+        null = null.detach().float().to(device)
+        absent_tok = tokenize(sample_absent_wordings(absent_size, seed)).to(device)
+        held_absent = sample_absent_wordings(
+            max(64, heldout_size // 4), seed + 1, wording="heldout"
+        )
+    before = paraphrase_scores(clip, tokenize, held, h_targets, h_table, held_absent, null)
     anchors = sorted(table)
     anchor_emb = torch.stack([table[t] for t in anchors]).to(device)
     anchor_tok = tokenize(anchors).to(device)
@@ -252,6 +345,10 @@ def match_paraphrases(
             contrast = contrastive_loss(e, targets[idx], labels[idx], temperature)
             anchor = relative_error(clip.encode_text(anchor_tok[a_idx]).float(), anchor_emb[a_idx])
             loss = match + contrast_weight * contrast + anchor_weight * anchor.mean()
+            if absent_tok is not None and null is not None:
+                n_idx = torch.randint(len(absent_tok), (batch_size // 4,), generator=gen).to(device)
+                a_e = clip.encode_text(absent_tok[n_idx]).float()
+                loss = loss + absent_weight * relative_error(a_e, null.expand_as(a_e)).mean()
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -262,10 +359,32 @@ def match_paraphrases(
         for p, r in zip(params, was, strict=True):
             p.requires_grad_(r)
         clip.eval()
-    after = paraphrase_scores(clip, tokenize, held, h_targets, h_table)
+    after = paraphrase_scores(clip, tokenize, held, h_targets, h_table, held_absent, null)
     k = min(heldout_size, len(train))
     train_after = paraphrase_scores(clip, tokenize, train[:k], targets[:k].cpu(), table)
     return ParaphraseResult(steps, loss_value, before, after, train_after)
+
+
+def _null_for(model: nn.Module, views: int, seed: int, progress: bool) -> NullEmbedding:
+    """Render ``views`` training-distribution views and fit the null embedding on them."""
+    from services.segmenter.data.spec import open_dataset
+
+    cfg = model.config  # type: ignore[attr-defined]
+    h, w = cfg.native_size
+    data = open_dataset(
+        f"workspace:seed={10_000 + seed},n={views},size={h}", train=True, progress=progress
+    )
+    imgs = np.stack([data[i].image for i in range(views)])
+    x = torch.from_numpy(imgs).permute(0, 3, 1, 2).float() / 255.0
+    if x.shape[2:] != (h, w):
+        x = F.interpolate(x, size=(h, w), mode="bilinear", align_corners=False)
+    x = (x - torch.tensor(cfg.mean).view(1, 3, 1, 1)) / torch.tensor(cfg.std).view(1, 3, 1, 1)
+    backbone = model.backbone  # type: ignore[attr-defined]
+    with torch.no_grad():
+        init = backbone.clip.encode_text(backbone.tokenize(sample_absent_wordings(64, seed))).mean(
+            0
+        )
+    return find_null_embedding(model, x, init, seed=seed)
 
 
 def run_train_text_command(args: argparse.Namespace) -> int:
@@ -292,6 +411,13 @@ def run_train_text_command(args: argparse.Namespace) -> int:
         raise CliError(str(exc)) from exc
     if not hasattr(model, "backbone") or not hasattr(model.backbone, "clip"):
         raise CliError(f"{src} has no CLIP text tower to train")
+    null = None
+    if args.absent_null:
+        null = _null_for(model, args.null_views, args.seed, progress=not args.quiet)
+        print(
+            f"null embedding: {null.empty_fraction:.0%} of {args.null_views // 4} held-back "
+            f"views empty (highest pixel {null.max_probability:.4f})"
+        )
     try:
         result = match_paraphrases(
             model,
@@ -303,6 +429,8 @@ def run_train_text_command(args: argparse.Namespace) -> int:
             temperature=args.temperature,
             contrast_weight=args.contrast_weight,
             anchor_weight=args.anchor_weight,
+            null=None if null is None else null.embedding,
+            absent_weight=args.absent_weight,
             seed=args.seed,
             progress=not args.quiet,
         )
@@ -318,9 +446,19 @@ def run_train_text_command(args: argparse.Namespace) -> int:
         "history": history,
         "paraphrase": {"recipe": recipe, **dataclasses.asdict(result)},
     }
+    if null is not None:
+        extra["paraphrase"]["null"] = {
+            "empty_fraction": null.empty_fraction,
+            "max_probability": null.max_probability,
+        }
     save_model_folder(model, out, extra=extra, dtype="float32")  # type: ignore[arg-type]
     (out / "paraphrase.json").write_text(json.dumps(dataclasses.asdict(result), indent=2) + "\n")
     b, a = result.before, result.after
+    if a.absent_to_null is not None:
+        print(
+            f"held-out absent-object wordings: distance to the null embedding "
+            f"{b.absent_to_null:.3f} -> {a.absent_to_null:.3f}"
+        )
     print(
         f"held-out wordings ({a.n}): distance to their referent {b.relative_error:.3f} -> "
         f"{a.relative_error:.3f}, nearest referent right {b.top1:.3f} -> {a.top1:.3f}; "
