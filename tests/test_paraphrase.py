@@ -182,6 +182,7 @@ def test_a_null_embedding_empties_the_map_on_views_it_was_not_fitted_on() -> Non
     import numpy as np
 
     from services.segmenter.data.spec import open_dataset
+    from services.segmenter.data.torch_dataset import normalise
     from services.segmenter.inference import DEFAULT_MODEL_DIR
 
     torch.manual_seed(0)
@@ -191,9 +192,7 @@ def test_a_null_embedding_empties_the_map_on_views_it_was_not_fitted_on() -> Non
     data = open_dataset("workspace:seed=3,n=8,size=64", train=True, progress=False)  # fast
     order = [0, 2, 3, 4, 6, 7, 1, 5]  # held back last: views 1 and 5, a utensil in each
     x = torch.from_numpy(np.stack([data[i].image for i in order])).permute(0, 3, 1, 2) / 255
-    x = (x - torch.tensor(model.config.mean).view(1, 3, 1, 1)) / torch.tensor(
-        model.config.std
-    ).view(1, 3, 1, 1)
+    x = normalise(x, model.config.mean, model.config.std)
     assert data[1].prompt == "look at the kitchen utensil"
     init = model.encode_text(model.tokenize([data[1].prompt]))[0]
     before = model(x[6:], text_embedding=init.expand(2, -1))[-1].amax()  # probabilities

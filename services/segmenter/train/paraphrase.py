@@ -368,6 +368,7 @@ def match_paraphrases(
 def _null_for(model: nn.Module, views: int, seed: int, progress: bool) -> NullEmbedding:
     """Render ``views`` training-distribution views and fit the null embedding on them."""
     from services.segmenter.data.spec import open_dataset
+    from services.segmenter.data.torch_dataset import normalise
 
     cfg = model.config  # type: ignore[attr-defined]
     h, w = cfg.native_size
@@ -378,7 +379,7 @@ def _null_for(model: nn.Module, views: int, seed: int, progress: bool) -> NullEm
     x = torch.from_numpy(imgs).permute(0, 3, 1, 2).float() / 255.0
     if x.shape[2:] != (h, w):
         x = F.interpolate(x, size=(h, w), mode="bilinear", align_corners=False)
-    x = (x - torch.tensor(cfg.mean).view(1, 3, 1, 1)) / torch.tensor(cfg.std).view(1, 3, 1, 1)
+    x = normalise(x, cfg.mean, cfg.std)
     backbone = model.backbone  # type: ignore[attr-defined]
     with torch.no_grad():
         init = backbone.clip.encode_text(backbone.tokenize(sample_absent_wordings(64, seed))).mean(
