@@ -411,19 +411,51 @@ def _visible_sets(
     return seen, targets, view.part_pixels()
 
 
-def negative_prompt(scene: Scene, rng: np.random.Generator) -> str | None:
-    """A prompt that refers to nothing in ``scene`` (a kind that is absent), or ``None``."""
+def hard_negative_pairs(scene: Scene) -> list[tuple[str, str]]:
+    """(kind, colour) pairs that no object of ``scene`` is, but that look like one that is: an
+    absent kind in a colour some object has ("the yellow lemon" beside a yellow pepper), or a
+    present kind in a colour none of its objects has ("the green banana" beside a yellow one).
+
+    Why: the model's commonest mistake is a confident mask on an object that shares the
+    prompt's colour or kind; a uniformly drawn absent kind rarely asks that question.
+    """
+    present = scene.kinds()
+    colours = {o.colour for o in scene.objects}
+    out = []
+    for name, kind in KINDS.items():
+        have = {o.colour for o in scene.objects if o.kind == name}
+        for colour in kind.colours:
+            if name in present:
+                if colour not in have:
+                    out.append((name, colour))
+            elif colour in colours:
+                out.append((name, colour))
+    return out
+
+
+def negative_prompt(scene: Scene, rng: np.random.Generator, *, hard: bool = False) -> str | None:
+    """A prompt that refers to nothing in ``scene`` (a kind that is absent), or ``None``.
+
+    ``hard``: the kind and colour come from :func:`hard_negative_pairs` and the description
+    names both (falling back to an absent kind when the scene has no such pair).
+    """
     present = scene.kinds()
     absent = [k for k in KINDS if k not in present]
-    if not absent:
+    pairs = hard_negative_pairs(scene) if hard else []
+    if not absent and not pairs:
         return None
     for _ in range(8):
-        kind = KINDS[absent[int(rng.integers(len(absent)))]]
-        colour = list(kind.colours)[int(rng.integers(len(kind.colours)))]
+        if pairs:
+            name, colour = pairs[int(rng.integers(len(pairs)))]
+            kind = KINDS[name]
+        else:
+            kind = KINDS[absent[int(rng.integers(len(absent)))]]
+            colour = list(kind.colours)[int(rng.integers(len(kind.colours)))]
         descs = [
             d
             for d in _describe(kind, colour)
             if not any(_matches(KINDS[o.kind], o.colour, d.attrs) for o in scene.objects)
+            and (not pairs or {"name", "colour"} <= {key for key, _ in d.attrs})
         ]
         if not descs:
             continue
@@ -436,7 +468,7 @@ def negative_prompt(scene: Scene, rng: np.random.Generator) -> str | None:
         if not ts:
             continue
         return _fill_part(ts[int(rng.integers(len(ts)))], d.text, d.plural, spec.name)
-    return None
+    return negative_prompt(scene, rng) if pairs else None
 
 
 def sample_training_prompt(
@@ -446,15 +478,19 @@ def sample_training_prompt(
     *,
     view: View | None = None,
     min_pixels: int = 30,
+    p_hard: float = 0.0,
 ) -> PromptSample:
     """One training prompt: object-oriented or affordance-enriched for a random object (or part)
-    with probability 1 - ``p_negative`` (half each), else a negative with no referent.
+    with probability 1 - ``p_negative`` (half each), else a negative with no referent; with
+    probability ``p_hard`` that negative is a hard one (:func:`hard_negative_pairs`).
 
     With ``view``, positives refer only to objects/parts with at least ``min_pixels`` visible
     pixels, and ambiguity is judged among the objects the camera sees.
     """
     if not 0.0 <= p_negative <= 1.0:
         raise ValueError(f"p_negative must be in [0, 1], got {p_negative}")
+    if not 0.0 <= p_hard <= 1.0:
+        raise ValueError(f"p_hard must be in [0, 1], got {p_hard}")
     seen, targets, part_px = _visible_sets(view, min_pixels)
     if rng.random() >= p_negative:
         got = first_positive(
@@ -465,7 +501,9 @@ def sample_training_prompt(
         )
         if got is not None:
             return got
-    neg = negative_prompt(scene, rng)
+    # no draw when p_hard is 0, so the recipes before p_hard replay exactly
+    hard = p_hard > 0 and bool(rng.random() < p_hard)
+    neg = negative_prompt(scene, rng, hard=hard)
     if neg is not None:
         return PromptSample(neg, "negative", None)
     raise ValueError("this scene has every kind in it: no negative prompt, and no positive one")

@@ -2,8 +2,8 @@
 
 Forms (options after the first part are ``key=value``, in any order)::
 
-    workspace:seed=S,n=N[,size=224][,split=train|test][,p_negative=0.2][,grammar=basic|rich]
-              [,wording=template|heldout][,absent=0|1][,fresh=0|1]
+    workspace:seed=S,n=N[,size=224][,split=train|test][,p_negative=0.2][,p_hard=0]
+              [,grammar=basic|rich][,wording=template|heldout][,absent=0|1][,fresh=0|1]
     phrasecut:ROOT[,split=train|val|test|miniv][,p_negative=0.2][,p_template=0.5]
     umd:ROOT[,split=train|val|test|all][,protocol=category|novel][,stride=1][,p_negative=0.2]
 
@@ -27,7 +27,7 @@ WORKSPACE_SPLITS: tuple[str, ...] = ("train", "test")
 
 VALID_FORMS = (
     "valid data specs:\n"
-    "  workspace:seed=S,n=N[,size=224][,split=train|test][,p_negative=0.2]"
+    "  workspace:seed=S,n=N[,size=224][,split=train|test][,p_negative=0.2][,p_hard=0]"
     "[,grammar=basic|rich][,wording=template|heldout][,absent=0|1][,fresh=0|1]\n"
     "  phrasecut:ROOT[,split=train|val|test|miniv][,p_negative=0.2][,p_template=0.5]\n"
     "  umd:ROOT[,split=train|val|test|all][,protocol=category|novel][,stride=1]"
@@ -53,6 +53,7 @@ class WorkspaceSpec:
     size: int = 224
     split: str = "train"
     p_negative: float = 0.2
+    p_hard: float = 0.0
     grammar: str = "basic"
     wording: str = "template"
     absent: int = 0
@@ -200,6 +201,7 @@ def open_dataset(
             size=parsed.size,
             split=parsed.split,
             p_negative=parsed.p_negative,
+            p_hard=parsed.p_hard,
             train=train,
             prompt_seed=seed,
             cache=cache,

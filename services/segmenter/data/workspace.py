@@ -8,9 +8,11 @@ the next attempt for the same k is rendered, so every index has a usable view.
 
 Training accesses draw a prompt per (prompt seed, epoch, k) with the world's
 ``sample_training_prompt`` (object-oriented or affordance-enriched, half each, or a negative
-with probability ``p_negative``). Testing follows the paper: view k yields samples 2k (an
-object-oriented prompt for one referent, its whole visible mask) and 2k+1 (an affordance-
-enriched prompt for a visible part of the same referent), from ``test_prompt_samples``.
+with probability ``p_negative``; a fraction ``p_hard`` of those negatives are hard ones that
+share a colour or a kind with what is in view, see ``hard_negative_pairs``). Testing follows
+the paper: view k yields samples 2k (an object-oriented prompt for one referent, its whole
+visible mask) and 2k+1 (an affordance-enriched prompt for a visible part of the same
+referent), from ``test_prompt_samples``.
 
 Rendering costs tens of milliseconds per view on one core, so each view is rendered once and
 kept: in memory by default, or under ``cache=DIR`` on disk (``images.npy`` and ``labels.npy``
@@ -273,6 +275,7 @@ class WorkspaceDataset:
         size: int = 224,
         split: str = "train",
         p_negative: float = 0.2,
+        p_hard: float = 0.0,
         train: bool,
         prompt_seed: int = 0,
         cache: str | Path | None = None,
@@ -289,6 +292,10 @@ class WorkspaceDataset:
             raise ValueError(f"workspace needs n >= 1 and size >= 16, got n={n}, size={size}")
         if not 0.0 <= p_negative <= 1.0:
             raise ValueError(f"p_negative must be in [0, 1], got {p_negative}")
+        if not 0.0 <= p_hard <= 1.0:
+            raise ValueError(f"p_hard must be in [0, 1], got {p_hard}")
+        if p_hard > 0 and grammar != "basic":
+            raise ValueError("p_hard (hard negatives) applies to grammar=basic only")
         if grammar not in rich_prompts.GRAMMARS:
             raise ValueError(f"grammar must be one of {rich_prompts.GRAMMARS}, got {grammar!r}")
         if wording not in ("template", "heldout"):
@@ -305,6 +312,7 @@ class WorkspaceDataset:
         self.seed, self.n, self.size, self.split = seed, n, size, split
         self.train, self.prompt_seed = train, prompt_seed
         self.p_negative = p_negative if train else 0.0
+        self.p_hard = p_hard if train else 0.0
         self.effects_strength = effects_strength
         self.progress = progress
         self.min_pixels = min_pixels_for(size)
@@ -451,7 +459,10 @@ class WorkspaceDataset:
             if self.grammar == "rich"
             else sample_training_prompt
         )
-        ps = sampler(rv.scene, rng, self.p_negative, view=rv.view, min_pixels=self.min_pixels)
+        extra = {"p_hard": self.p_hard} if self.p_hard > 0 else {}
+        ps = sampler(
+            rv.scene, rng, self.p_negative, view=rv.view, min_pixels=self.min_pixels, **extra
+        )
         return Sample(rv.view.image, mask_for(rv.view, ps.referent), ps.prompt, ps.kind, source_id)
 
     def __getitem__(self, index: int) -> Sample:
