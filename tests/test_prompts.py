@@ -343,3 +343,14 @@ def test_absent_prompts_name_nothing_in_the_scene() -> None:
         assert not re.search(r"\bred apple\b|\bblue (mug|cup)\b", low), p
     for j in range(50):
         assert P.absent_test_prompt(scene, np.random.default_rng(j))
+
+
+def test_a_plural_possessive_takes_no_s() -> None:
+    from services.world.prompts import _fill_part
+
+    assert _fill_part("the {obj}'s {part}", "green scissors", True, "handles") == (
+        "the green scissors' handles"
+    )
+    assert _fill_part("the {obj}'s {part}", "yellow banana", False, "peel") == (
+        "the yellow banana's peel"
+    )

@@ -277,9 +277,12 @@ def _fill_object(template: str, desc: Description) -> str:
 
 
 def _fill_part(template: str, obj_text: str, plural: bool, part: str) -> str:
-    return template.format(
+    text = template.format(
         obj=obj_text, part=part, s="" if plural else "s", its="their" if plural else "its"
     )
+    if plural and obj_text.endswith("s"):  # "the scissors' handles", not "scissors's"
+        text = text.replace(f"{obj_text}'s ", f"{obj_text}' ")
+    return text
 
 
 def _templates_for_part(spec: PartSpec, whole: bool = False) -> list[str]:
