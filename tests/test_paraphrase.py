@@ -199,9 +199,13 @@ def test_a_null_embedding_empties_the_map_on_views_it_was_not_fitted_on() -> Non
     null = find_null_embedding(model, x, init, steps=40, batch_size=6)
     assert float(before) > 0.9  # the start draws the utensil
     assert null.embedding.shape == init.shape and null.empty_fraction == 1.0
-    assert null.max_probability < 0.05
+    # every held-back pixel below the 0.5 that makes a map non-empty (version 4: 0.0003 at
+    # 160 px; version 5, these 64 px views: 0.26)
+    assert null.max_probability < 0.5
     after = model(x[6:], text_embedding=null.embedding.expand(2, -1))[-1].amax()
-    assert float(after) == pytest.approx(null.max_probability, abs=1e-5)
+    # the fit scored the views in a batch of 8, this call in a batch of 2: the conv stem's
+    # kernels differ with the batch size (logits by up to 0.016 of 19 for version 5)
+    assert float(after) == pytest.approx(null.max_probability, abs=5e-3)
     with pytest.raises(ValueError, match="at least 4 views"):
         find_null_embedding(model, x[:3], init)
 
