@@ -373,14 +373,16 @@ class FakePipeline:
         while not self.stop.wait(0.1):
             frame_id += 1
             see_robot(bus)
-            for spec in bus.sent[seen:]:
+            # take the new specs once: one the gateway appends meanwhile is read next time
+            new = bus.sent[seen:]
+            seen += len(new)
+            for spec in new:
                 if spec.action == "start":
                     active = {"spec": spec, "step": 0, "hist": [], "t0": time.monotonic()}
                     self.status(spec, "probing", 0, [])
                 elif active is not None and spec.task_id == active["spec"].task_id:
                     self.status(spec, "cancelled", active["step"], active["hist"], "cancelled")
                     active = None
-            seen = len(bus.sent)
             t = 0.0 if active is None else min(1.0, (time.monotonic() - active["t0"]) / 6)
             frame, prob = camera(frame_id, t)
             bus.see_live(frame)
