@@ -269,3 +269,30 @@ def test_an_unsupported_open_clip_major_is_a_clear_error() -> None:
         check_open_clip_version("4.3.0")
     with pytest.raises(ImportError, match="needs open_clip_torch 3.x"):
         check_open_clip_version("2.24.0")
+
+
+def test_instance_norm_keeps_its_digits_when_a_channel_mean_dwarfs_its_spread() -> None:
+    from torch import nn
+
+    from services.segmenter.model.blocks import InstanceNorm
+
+    torch.manual_seed(0)
+    norm = InstanceNorm(4)
+    with torch.no_grad():
+        norm.weight.uniform_(0.5, 2.0)
+        norm.bias.uniform_(-1.0, 1.0)
+    plain = nn.GroupNorm(4, 4)
+    plain.load_state_dict(norm.state_dict())  # the same keys: old checkpoints load
+    # offsets of 1e3 on a spread of 1e-2, as a near-constant decoder channel has
+    x = (1e3 + 1e-2 * torch.randn(2, 4, 10, 10, dtype=torch.float64)).float()
+    exact = plain.double()(x.double())  # of the same float32 input
+    ours = norm(x).double()
+    theirs = plain.float()(x).double()
+    assert (ours - exact).abs().max() < 1e-3
+    assert (theirs - exact).abs().max() > 10 * (ours - exact).abs().max()
+    # on ordinary inputs the two are the same norm
+    y = torch.randn(3, 4, 7, 9)
+    assert torch.allclose(norm(y), plain(y), atol=1e-5)
+    # channels-last stays channels-last
+    z = y.contiguous(memory_format=torch.channels_last)
+    assert norm(z).is_contiguous(memory_format=torch.channels_last)

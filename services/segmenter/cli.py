@@ -29,6 +29,12 @@ def _train_text(args: argparse.Namespace) -> int:
     return run_train_text_command(args)
 
 
+def _train_presence(args: argparse.Namespace) -> int:
+    from services.segmenter.train.presence import run_train_presence_command
+
+    return run_train_presence_command(args)
+
+
 def _evaluate(args: argparse.Namespace) -> int:
     from services.segmenter.evaluate import run_evaluate_command
 
@@ -101,6 +107,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     _register_train(sub)
     _register_train_text(sub)
+    _register_train_presence(sub)
     _register_evaluate(sub)
 
     p = sub.add_parser(
@@ -279,6 +286,59 @@ def _register_train_text(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_train_text)
 
 
+def _register_train_presence(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "train-presence",
+        help="give a trained model a presence head: an empty map, not a false one, for a "
+        "prompt about nothing in view",
+        description=(
+            "Attach a small presence head to a clipunetr checkpoint and train it, everything "
+            "else frozen, to say whether the prompt's referent is in view at all. Where it says "
+            "absent, the segmenter returns an empty map and the servo ends the task as 'target "
+            "not found'. The maps of the prompts it lets through do not change. The labels come "
+            "from --data's prompt sampler (p_negative: prompts about kinds not in the scene; "
+            "grammar=rich adds things outside the catalogue). The threshold is set on --val "
+            "(test views with absent=1) to keep --keep of the present prompts whose map is "
+            "non-empty. One image forward per view, then seconds per 1000 steps. Writes "
+            "OUT/presence.json with the gate's rates on --val."
+        ),
+    )
+    p.add_argument("--checkpoint", default=None, help="checkpoint folder (default: shipped)")
+    p.add_argument("--out", required=True, help="folder for the new checkpoint")
+    p.add_argument(
+        "--data",
+        default=None,
+        help="training views and prompts (default: workspace:seed=0,n=VIEWS,size=NATIVE,"
+        "grammar=rich,p_negative=0.5)",
+    )
+    p.add_argument(
+        "--val",
+        default=None,
+        help="threshold and report set (default: workspace:split=test,seed=3,n=100,"
+        "size=NATIVE,absent=1)",
+    )
+    p.add_argument("--views", type=int, default=6000, help="training views used (6000)")
+    p.add_argument(
+        "--prompts-per-view", type=int, default=1, help="prompts drawn per training view (1)"
+    )
+    p.add_argument("--steps", type=int, default=1500, help="optimiser steps (1500)")
+    p.add_argument("--batch-size", type=int, default=128, help="prompts per step (128)")
+    p.add_argument("--lr", type=float, default=2e-3, help="peak learning rate, one-cycle (2e-3)")
+    p.add_argument("--hidden", type=int, default=64, help="hidden width of the head (64)")
+    p.add_argument(
+        "--keep",
+        type=float,
+        default=0.975,
+        help="share of --val's present prompts with a non-empty map that the gate must pass "
+        "(0.975)",
+    )
+    p.add_argument("--cache", default=None, help="folder of rendered workspace views to reuse")
+    p.add_argument("--seed", type=int, default=0, help="seed of the prompts and batches (0)")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=_train_presence)
+
+
 def _register_evaluate(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "evaluate",
@@ -311,6 +371,12 @@ def _register_evaluate(sub: argparse._SubParsersAction) -> None:
         "grounding errors from shape errors",
     )
     p.add_argument("--seed", type=int, default=0, help="prompt seed of the test protocol")
+    p.add_argument(
+        "--no-presence-gate",
+        action="store_true",
+        help="score the decoder's maps as they are, without the presence head's gate (for a "
+        "model that has one)",
+    )
     p.add_argument("--cache", default=None, help="folder keeping rendered workspace views")
     p.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:1 ...")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")

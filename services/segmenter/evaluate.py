@@ -404,7 +404,12 @@ def run_evaluate_command(args: argparse.Namespace) -> int:
         torch.set_num_threads(args.threads)
     checkpoint = Path(args.checkpoint) if args.checkpoint else default_model_dir()
     try:
-        segmenter = Segmenter.load(checkpoint, device=args.device, batch_size=args.batch_size)
+        segmenter = Segmenter.load(
+            checkpoint,
+            device=args.device,
+            batch_size=args.batch_size,
+            presence_gate=not getattr(args, "no_presence_gate", False),
+        )
     except CheckpointError as exc:
         raise CliError(str(exc)) from exc
     try:
@@ -444,6 +449,13 @@ def run_evaluate_command(args: argparse.Namespace) -> int:
     )
     h, w = segmenter.size
     print(f"checkpoint {checkpoint} ({segmenter.config.model}, native {h}x{w}) on {args.data}")
+    if segmenter.model.has_presence:
+        state = (
+            f"on (maps emptied below presence {segmenter.presence_threshold:.3f})"
+            if segmenter.presence_gate
+            else "off (--no-presence-gate: the decoder's maps as they are)"
+        )
+        print(f"presence gate {state}")
     print(ev.table())
     if ev.groups:
         print("\nper object kind (weakest object-prompt Sm first):")
@@ -465,7 +477,12 @@ def run_evaluate_command(args: argparse.Namespace) -> int:
     if args.json:
         out = Path(args.json)
         out.parent.mkdir(parents=True, exist_ok=True)
-        payload = {**ev.to_json(), "checkpoint": str(checkpoint), "data": args.data}
+        payload = {
+            **ev.to_json(),
+            "checkpoint": str(checkpoint),
+            "data": args.data,
+            "presence_gate": segmenter.presence_gate,
+        }
         out.write_text(json.dumps(payload, indent=2) + "\n", encoding="utf-8")
         print(f"wrote {out}")
     if args.figure:

@@ -8,6 +8,11 @@ frame), so the text tower runs once per distinct prompt.
 Backends for the image path: ``torch`` (eager) or ``onnx`` (ONNX Runtime on the CPU, the same
 maps to ~1e-4 and several times faster on 2 cores, see ``ort_backend``); ``auto``, the
 default of :meth:`Segmenter.load`, takes ``onnx`` on the CPU when onnxruntime is installed.
+
+A model with a presence head (``promptservo train-presence``) also says whether the referent is
+in view at all; where its presence probability is below the model's threshold the map is
+returned empty, so a prompt about nothing in view ends as "target not found" instead of a false
+mask (``presence_gate=False`` returns the decoder's maps as they are).
 """
 
 from __future__ import annotations
@@ -50,6 +55,7 @@ class Segmenter:
         batch_size: int = 8,
         cache_size: int = 256,
         backend: str = "torch",
+        presence_gate: bool = True,
     ) -> None:
         config = config or model.config
         if config is None:
@@ -62,6 +68,9 @@ class Segmenter:
         self.size = config.native_size
         self.batch_size = batch_size
         self.cache_size = cache_size
+        #: Empty the maps whose presence probability is below the model's threshold.
+        self.presence_gate = bool(presence_gate) and model.has_presence
+        self.presence_threshold = float(getattr(model, "presence_threshold", 0.5))
         self._mean = torch.tensor(config.mean, device=self.device).view(1, 3, 1, 1)
         self._std = torch.tensor(config.std, device=self.device).view(1, 3, 1, 1)
         self._text: OrderedDict[str, torch.Tensor] = OrderedDict()
@@ -145,9 +154,16 @@ class Segmenter:
 
     def fused_logits(self, x: torch.Tensor, text: torch.Tensor) -> torch.Tensor:
         """(B, 1, h, w) fused logits of preprocessed images, from the chosen backend."""
+        return self.fused_with_presence(x, text)[0]
+
+    def fused_with_presence(
+        self, x: torch.Tensor, text: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Fused logits and (B,) presence logits (``None`` without a presence head)."""
         if self._ort is not None:
             return self._ort(x, text)
-        return self.model.forward_logits(x, text_embedding=text)[-1]
+        maps, presence = self.model.forward_with_presence(x, text_embedding=text)
+        return maps[-1], presence
 
     # --- the call --------------------------------------------------------------------------
     @torch.inference_mode()
@@ -157,8 +173,17 @@ class Segmenter:
         """Probability maps (float32, H x W in [0, 1]) of the fused output, one per image.
 
         ``images``: uint8 RGB H x W x 3 (H x W gray and H x W x 4 RGBA are accepted), any sizes.
-        ``prompts``: one per image, or a single string for all of them.
+        ``prompts``: one per image, or a single string for all of them. With a presence head
+        and the gate on, a map whose referent the model judges absent is all zeros.
         """
+        return self.predict_scored(images, prompts)[0]
+
+    @torch.inference_mode()
+    def predict_scored(
+        self, images: Sequence[np.ndarray] | np.ndarray, prompts: Sequence[str] | str
+    ) -> tuple[list[np.ndarray], list[float | None]]:
+        """:meth:`predict` plus each prompt's presence probability (``None`` per image for a
+        model without a presence head)."""
         if isinstance(images, np.ndarray) and images.ndim in (2, 3) and images.dtype == np.uint8:
             images = [images]
         images = [_as_rgb(img, i) for i, img in enumerate(images)]
@@ -168,17 +193,25 @@ class Segmenter:
         if len(prompts) != len(images):
             raise ValueError(f"{len(images)} images but {len(prompts)} prompts")
         out: list[np.ndarray] = []
+        scores: list[float | None] = []
         for start in range(0, len(images), self.batch_size):
             chunk = images[start : start + self.batch_size]
             x = self.preprocess(chunk)
             text = self.text_embeddings(prompts[start : start + self.batch_size])
-            probs = self.fused_logits(x, text).float().sigmoid()
-            for img, p in zip(chunk, probs, strict=True):
+            logits, presence = self.fused_with_presence(x, text)
+            probs = logits.float().sigmoid()
+            present = presence.float().sigmoid() if presence is not None else None
+            for i, (img, p) in enumerate(zip(chunk, probs, strict=True)):
+                score = None if present is None else float(present[i])
+                scores.append(score)
+                if self.presence_gate and score is not None and score < self.presence_threshold:
+                    out.append(np.zeros(img.shape[:2], np.float32))
+                    continue
                 full = F.interpolate(
                     p[None], size=img.shape[:2], mode="bilinear", align_corners=False
                 )
                 out.append(full[0, 0].clamp_(0, 1).cpu().numpy().astype(np.float32, copy=False))
-        return out
+        return out, scores
 
     __call__ = predict
 

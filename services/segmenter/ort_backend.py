@@ -5,7 +5,8 @@ operators (layout copies, separate norm and activation kernels). Exported once t
 ONNX Runtime fuses them; on 2 cores it runs the same fused map several times faster
 (docs/benchmarks.md), within ~1e-4 of eager PyTorch.
 
-Only ``images, text embedding -> fused logits`` is exported, with a free batch axis and the
+Only ``images, text embedding -> fused logits`` (and, for a model with a presence head, its
+presence logits as a second output) is exported, with a free batch axis and the
 checkpoint's native size fixed; the text tower stays in PyTorch behind the prompt cache. The
 export takes seconds, so the graph is cached on disk (``$PROMPTSERVO_CACHE``, else
 ``$XDG_CACHE_HOME/promptservo`` or ``~/.cache/promptservo``), keyed by a hash of the weights,
@@ -31,7 +32,7 @@ from services.segmenter.model.base import SegmentationModel
 log = logging.getLogger(__name__)
 
 CACHE_ENV = "PROMPTSERVO_CACHE"
-_EXPORT_FORMAT = 2  # bump when the exported graph changes
+_EXPORT_FORMAT = 3  # bump when the exported graph changes
 
 
 def available() -> bool:
@@ -53,7 +54,8 @@ def cache_dir() -> Path:
 
 
 class _FusedLogits(nn.Module):
-    """``forward_logits(...)[-1]`` at one input size, the positional embedding a constant."""
+    """``forward_logits(...)[-1]`` (plus presence logits where the model has a head) at one
+    input size, the positional embedding a constant."""
 
     def __init__(self, model: SegmentationModel, size: tuple[int, int]) -> None:
         super().__init__()
@@ -61,13 +63,16 @@ class _FusedLogits(nn.Module):
         backbone = model.backbone
         self._pos = backbone.positional_embedding(backbone.grid_for(*size)).detach().clone()
 
-    def forward(self, images: torch.Tensor, text: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self, images: torch.Tensor, text: torch.Tensor
+    ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
         backbone = self.model.backbone
         # The antialiased bicubic resize of the positional embedding has no ONNX operator; at
         # a fixed size it is a constant, so the traced graph reads the precomputed one.
         backbone.positional_embedding = lambda grid: self._pos
         try:
-            return self.model.forward_logits(images, text_embedding=text)[-1]
+            maps, presence = self.model.forward_with_presence(images, text_embedding=text)
+            return maps[-1] if presence is None else (maps[-1], presence)
         finally:
             del backbone.positional_embedding
 
@@ -96,20 +101,27 @@ def export_onnx(model: SegmentationModel, size: tuple[int, int], embed_dim: int)
     try:
         with torch.inference_mode(False), torch.no_grad(), warnings.catch_warnings():
             warnings.simplefilter("ignore")  # the exporter's deprecation and tracer notices
-            _export(wrapper, images, text, buf)
+            _export(wrapper, images, text, buf, model.has_presence)
     finally:
         torch.backends.mha.set_fastpath_enabled(fastpath)
     return buf.getvalue()
 
 
-def _export(wrapper: nn.Module, images: torch.Tensor, text: torch.Tensor, buf: io.BytesIO) -> None:
+def _export(
+    wrapper: nn.Module,
+    images: torch.Tensor,
+    text: torch.Tensor,
+    buf: io.BytesIO,
+    presence: bool = False,
+) -> None:
+    outputs = ["logits", "presence"] if presence else ["logits"]
     torch.onnx.export(
         wrapper,
         (images, text),
         buf,
         input_names=["images", "text"],
-        output_names=["logits"],
-        dynamic_axes={"images": {0: "batch"}, "text": {0: "batch"}, "logits": {0: "batch"}},
+        output_names=outputs,
+        dynamic_axes={name: {0: "batch"} for name in ("images", "text", *outputs)},
         opset_version=18,
         dynamo=False,
     )
@@ -131,7 +143,8 @@ def _cached_onnx(model: SegmentationModel, size: tuple[int, int], embed_dim: int
 
 
 class OrtForward:
-    """Fused logits from ONNX Runtime: ``(B, 3, H, W)`` normalised images -> ``(B, 1, H, W)``."""
+    """Fused logits from ONNX Runtime: ``(B, 3, H, W)`` normalised images -> ``(B, 1, H, W)``,
+    and (B,) presence logits (``None`` for a model without a presence head)."""
 
     def __init__(self, model: SegmentationModel, size: tuple[int, int], threads: int) -> None:
         import onnxruntime as ort
@@ -152,9 +165,12 @@ class OrtForward:
         self.session = ort.InferenceSession(data, opts, providers=["CPUExecutionProvider"])
         self.size = tuple(size)
 
-    def __call__(self, images: torch.Tensor, text: torch.Tensor) -> torch.Tensor:
+    def __call__(
+        self, images: torch.Tensor, text: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
         feeds = {
             "images": np.ascontiguousarray(images.float().cpu().numpy()),
             "text": np.ascontiguousarray(text.float().cpu().numpy()),
         }
-        return torch.from_numpy(self.session.run(None, feeds)[0])
+        out = self.session.run(None, feeds)
+        return torch.from_numpy(out[0]), torch.from_numpy(out[1]) if len(out) > 1 else None

@@ -186,11 +186,19 @@ def run_segment_command(args: argparse.Namespace) -> int:
         segmenter = Segmenter.load(ckpt, device=device, batch_size=getattr(args, "batch_size", 8))
     except CheckpointError as exc:
         raise CliError(str(exc)) from exc
-    probs = segmenter.predict([rgbs[img] for img, _ in pairs], [p for _, p in pairs])
-    for (img, prompt), prob, (out, overlay) in zip(pairs, probs, outputs, strict=True):
+    probs, presence = segmenter.predict_scored(
+        [rgbs[img] for img, _ in pairs], [p for _, p in pairs]
+    )
+    for (img, prompt), prob, score, (out, overlay) in zip(
+        pairs, probs, presence, outputs, strict=True
+    ):
         mask = np.clip(np.rint(prob * 255.0), 0, 255).astype(np.uint8)
         _write(out, mask)
         share = f"{(prob >= 0.5).mean():.1%} above 0.5"
+        if score is not None and segmenter.presence_gate and score < segmenter.presence_threshold:
+            share = f"empty: not in view, presence {score:.3f} < {segmenter.presence_threshold:.3f}"
+        elif score is not None:
+            share += f", presence {score:.3f}"
         print(f"wrote {out} ({mask.shape[1]}x{mask.shape[0]}, {share}; {img}: {prompt!r})")
         if overlay is not None:
             _write(

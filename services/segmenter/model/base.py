@@ -59,6 +59,16 @@ class SegmentationModel(nn.Module):
         ``images`` are CLIP-normalised (B, 3, H, W) with H, W multiples of the patch size;
         pass either ``tokens`` (B, L) or a precomputed ``text_embedding`` (B, embed_dim).
         """
+        return self.forward_with_presence(images, tokens, text_embedding=text_embedding)[0]
+
+    def forward_with_presence(
+        self,
+        images: torch.Tensor,
+        tokens: torch.Tensor | None = None,
+        *,
+        text_embedding: torch.Tensor | None = None,
+    ) -> tuple[list[torch.Tensor], torch.Tensor | None]:
+        """:meth:`forward_logits` plus (B,) presence logits, ``None`` without a presence head."""
         if (tokens is None) == (text_embedding is None):
             raise ValueError("pass exactly one of tokens or text_embedding")
         if text_embedding is None:
@@ -70,7 +80,12 @@ class SegmentationModel(nn.Module):
             )
         grid = self.backbone.grid_for(images.shape[2], images.shape[3])
         feats = self.backbone.forward_tokens(images, self.taps)
-        return self.decode(images, feats, grid, text_embedding)
+        return self.decode_with_presence(images, feats, grid, text_embedding)
+
+    @property
+    def has_presence(self) -> bool:
+        """Whether the model says if a referent is in view at all (a trained presence head)."""
+        return getattr(self, "presence", None) is not None
 
     def forward(
         self,
@@ -95,6 +110,16 @@ class SegmentationModel(nn.Module):
     ) -> list[torch.Tensor]:
         """Map the tapped tokens (each (B, 1+N, D), shallow first) to logit maps."""
         raise NotImplementedError
+
+    def decode_with_presence(
+        self,
+        images: torch.Tensor,
+        feats: list[torch.Tensor],
+        grid: tuple[int, int],
+        text: torch.Tensor,
+    ) -> tuple[list[torch.Tensor], torch.Tensor | None]:
+        """:meth:`decode` plus presence logits; models without a presence head give ``None``."""
+        return self.decode(images, feats, grid, text), None
 
     # --- parameters ------------------------------------------------------------------------
     def decoder_parameters(self) -> Iterator[nn.Parameter]:

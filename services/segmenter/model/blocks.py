@@ -9,14 +9,32 @@ import torch.nn.functional as F
 from torch import nn
 
 
-def instance_norm(channels: int) -> nn.GroupNorm:
-    """Affine instance norm (the release's norm), as ``GroupNorm(C, C)``.
+class InstanceNorm(nn.GroupNorm):
+    """Affine instance norm (the release's norm), as ``GroupNorm(C, C)`` on centred input.
 
     One group per channel normalises each sample's channel over H x W, exactly InstanceNorm2d
     with ``affine=True``; PyTorch's CPU GroupNorm kernel is ~4x faster than InstanceNorm2d
     (which runs batch_norm on a reshaped copy) and keeps channels-last tensors channels-last.
+    That kernel takes the variance in one pass (E[x^2] - E[x]^2) in float32, which loses the
+    digits of a channel whose mean is far larger than its spread: on version 5 of the shipped
+    model eager float32 maps were up to 1.15 logits from float64 while ONNX Runtime's were
+    within 4e-3. Subtracting the channel mean first (the norm does not change, it is shift
+    invariant) brings eager to 1.6e-3 for ~5 % more time. ONNX Runtime's own norm is exact
+    enough, so an ONNX export traces the plain norm and the graph stays as it was.
     """
-    return nn.GroupNorm(channels, channels)
+
+    def __init__(self, channels: int) -> None:
+        super().__init__(channels, channels)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if not torch.onnx.is_in_onnx_export():
+            x = x - x.mean(dim=(2, 3), keepdim=True)
+        return super().forward(x)
+
+
+def instance_norm(channels: int) -> InstanceNorm:
+    """The decoders' norm: :class:`InstanceNorm` (state dict keys ``weight``, ``bias``)."""
+    return InstanceNorm(channels)
 
 
 class ConvNormAct(nn.Sequential):
@@ -189,3 +207,26 @@ class TokenMLP(nn.Sequential):
 
     def __init__(self, dim: int, hidden: int) -> None:
         super().__init__(nn.Linear(dim, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, dim))
+
+
+class PresenceHead(nn.Module):
+    """Is the prompt's referent in view at all? One logit per image, from text-conditioned tokens.
+
+    Why: a segmentation decoder answers every prompt with *some* mask, so a prompt about a
+    thing that is not there ("the stapler") sends the servo after a false one. The head scores
+    each FiLM-ed token (LayerNorm, a two-layer MLP) and takes the maximum: present means "some
+    patch is the referent", the multiple-instance view of detection. It reads the tokens the
+    decoder reads and adds ~13k parameters on the tiny backbone; it is trained after the rest,
+    on frozen features (``promptservo train-presence``), so adding it never changes a map.
+    """
+
+    def __init__(self, width: int, hidden: int = 64) -> None:
+        super().__init__()
+        if hidden < 1:
+            raise ValueError(f"presence head hidden width must be >= 1, got {hidden}")
+        self.norm = nn.LayerNorm(width)
+        self.mlp = nn.Sequential(nn.Linear(width, hidden), nn.GELU(), nn.Linear(hidden, 1))
+
+    def forward(self, tokens: torch.Tensor) -> torch.Tensor:
+        """(B, N, D) tokens without the class token -> (B,) presence logits."""
+        return self.mlp(self.norm(tokens)).squeeze(-1).amax(dim=1)

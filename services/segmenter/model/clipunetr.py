@@ -23,6 +23,7 @@ shipped model's.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -34,6 +35,7 @@ from services.segmenter.model.base import SegmentationModel
 from services.segmenter.model.blocks import (
     ConvNormAct,
     FiLM,
+    PresenceHead,
     ResConvBlock,
     SideFusion,
     UpEncoder,
@@ -55,6 +57,8 @@ class CLIPUNetrConfig:
     image_block: str = "conv"  # "conv": ConvNormAct on the raw image; "res": ResConvBlock
     bottleneck: bool = True  # False: no D -> c4 block; the first stage takes the D-wide grid
     align_corners: bool = False  # of every bilinear resize (True in the official release)
+    presence: int = 0  # hidden width of a PresenceHead on the FiLM-ed last tap; 0: none
+    presence_threshold: float = 0.5  # presence probability below which a map is emptied
 
     def resolve(self, backbone: BackboneConfig) -> CLIPUNetrConfig:
         taps = self.taps or backbone.default_taps((0.25, 0.5, 0.75, 1.0))
@@ -69,6 +73,12 @@ class CLIPUNetrConfig:
             raise ValueError(
                 f"clipunetr image_block must be 'conv' or 'res', got {self.image_block!r}"
             )
+        if self.presence < 0:
+            raise ValueError(f"clipunetr presence must be >= 0 (0: no head), got {self.presence}")
+        if not 0.0 <= self.presence_threshold <= 1.0:
+            raise ValueError(
+                f"clipunetr presence_threshold must be in [0, 1], got {self.presence_threshold}"
+            )
         return CLIPUNetrConfig(
             widths=widths,
             taps=tuple(int(t) for t in taps),
@@ -77,6 +87,8 @@ class CLIPUNetrConfig:
             image_block=self.image_block,
             bottleneck=bool(self.bottleneck),
             align_corners=bool(self.align_corners),
+            presence=int(self.presence),
+            presence_threshold=float(self.presence_threshold),
         )
 
 
@@ -120,6 +132,33 @@ class CLIPUNetr(SegmentationModel):
         )
         self.sides = nn.ModuleList(nn.Conv2d(c, 1, 3, padding=1) for c in (c5, c4, c3, c2, c1))
         self.fuse = SideFusion(5)
+        self.presence: PresenceHead | None = PresenceHead(d, cfg.presence) if cfg.presence else None
+        self.presence_threshold = cfg.presence_threshold
+
+    def add_presence_head(self, hidden: int = 64, threshold: float = 0.5) -> PresenceHead:
+        """Attach a fresh presence head (``promptservo train-presence`` trains it) and record it
+        in the config, so the checkpoint rebuilds with it."""
+        self.presence = PresenceHead(self.backbone.width, hidden).to(self.device)
+        self.set_presence_threshold(threshold)
+        if self.config is not None:
+            kwargs = {**self.config.model_kwargs, "presence": int(hidden)}
+            self.config = dataclasses.replace(self.config, model_kwargs=kwargs)
+        return self.presence
+
+    def set_presence_threshold(self, threshold: float) -> None:
+        if not 0.0 <= threshold <= 1.0:
+            raise ValueError(f"presence threshold must be in [0, 1], got {threshold}")
+        self.presence_threshold = float(threshold)
+        if self.config is not None:
+            kwargs = {**self.config.model_kwargs, "presence_threshold": float(threshold)}
+            self.config = dataclasses.replace(self.config, model_kwargs=kwargs)
+
+    def presence_logits_from_tokens(self, last: torch.Tensor, text: torch.Tensor) -> torch.Tensor:
+        """(B,) presence logits from the last tap's tokens (B, 1+N, D): what training reuses
+        when one image forward serves several prompts."""
+        if self.presence is None:
+            raise ValueError("this model has no presence head (train one: train-presence)")
+        return self.presence(self.film(last[:, 1:], text))
 
     def decode(
         self,
@@ -128,6 +167,15 @@ class CLIPUNetr(SegmentationModel):
         grid: tuple[int, int],
         text: torch.Tensor,
     ) -> list[torch.Tensor]:
+        return self.decode_with_presence(images, feats, grid, text)[0]
+
+    def decode_with_presence(
+        self,
+        images: torch.Tensor,
+        feats: list[torch.Tensor],
+        grid: tuple[int, int],
+        text: torch.Tensor,
+    ) -> tuple[list[torch.Tensor], torch.Tensor | None]:
         h, w = images.shape[-2:]
         *early, last = feats
         # Skips finest first: image at H, tap1 at H/2, tap2 at H/4, tap3 at H/8.
@@ -138,7 +186,9 @@ class CLIPUNetr(SegmentationModel):
             else:
                 g = tokens_to_grid(tok, grid)
             skips.append(enc(g, (max(1, h >> k), max(1, w >> k))))
-        x = self.bottleneck(tokens_to_grid(self.film(last[:, 1:], text), grid, has_cls=False))
+        filmed = self.film(last[:, 1:], text)
+        presence = self.presence(filmed) if self.presence is not None else None
+        x = self.bottleneck(tokens_to_grid(filmed, grid, has_cls=False))
         features = [x]
         for stage, skip in zip(self.stages, reversed(skips), strict=True):
             x = stage(x, skip)
@@ -147,4 +197,4 @@ class CLIPUNetr(SegmentationModel):
             upsample_to(conv(f), (h, w), self.align_corners)
             for conv, f in zip(self.sides, features, strict=True)
         ]
-        return [*sides, self.fuse(sides)]
+        return [*sides, self.fuse(sides)], presence
