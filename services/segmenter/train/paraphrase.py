@@ -34,11 +34,8 @@ import argparse
 import dataclasses
 import json
 import math
-import shlex
-import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -391,25 +388,10 @@ def _null_for(model: nn.Module, views: int, seed: int, progress: bool) -> NullEm
 def run_train_text_command(args: argparse.Namespace) -> int:
     """The handler of ``promptservo train-text``: a checkpoint in, a checkpoint out."""
     from services.cli import CliError
-    from services.segmenter.checkpoint import (
-        CheckpointError,
-        load_checkpoint,
-        read_checkpoint_config,
-    )
-    from services.segmenter.inference import default_model_dir
     from services.segmenter.train.export import save_model_folder
+    from services.segmenter.train.stage import open_stage, stage_extra
 
-    src = Path(args.checkpoint) if args.checkpoint else default_model_dir()
-    out = Path(args.out)
-    if out.resolve() == src.resolve():
-        raise CliError(f"--out {out} is the checkpoint itself; write the new model elsewhere")
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    try:
-        model = load_checkpoint(src)
-        _, extra = read_checkpoint_config(src)
-    except CheckpointError as exc:
-        raise CliError(str(exc)) from exc
+    src, out, model, extra = open_stage(args)
     if not hasattr(model, "backbone") or not hasattr(model.backbone, "clip"):
         raise CliError(f"{src} has no CLIP text tower to train")
     null = None
@@ -437,16 +419,9 @@ def run_train_text_command(args: argparse.Namespace) -> int:
         )
     except ValueError as exc:
         raise CliError(str(exc)) from exc
-    command = "promptservo " + " ".join(shlex.quote(a) for a in sys.argv[1:])
-    recipe = {k: v for k, v in vars(args).items() if k not in ("func", "quiet")}
-    history = list(extra.get("history", []))
-    origin = args.checkpoint or f"{src.parent.name}/{src.name} (the default model)"
-    history.append({"stage": "train-text", "from": origin, "command": command})
-    extra = {
-        **{k: v for k, v in extra.items() if k not in ("dtype", "exported_from")},
-        "history": history,
-        "paraphrase": {"recipe": recipe, **dataclasses.asdict(result)},
-    }
+    extra = stage_extra(
+        extra, args, src, stage="train-text", key="paraphrase", report=dataclasses.asdict(result)
+    )
     if null is not None:
         extra["paraphrase"]["null"] = {
             "empty_fraction": null.empty_fraction,

@@ -21,11 +21,8 @@ import argparse
 import dataclasses
 import json
 import math
-import shlex
-import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -278,27 +275,13 @@ def train_presence_head(
 def run_train_presence_command(args: argparse.Namespace) -> int:
     """The handler of ``promptservo train-presence``: a checkpoint in, one with a head out."""
     from services.cli import CliError
-    from services.segmenter.checkpoint import (
-        CheckpointError,
-        load_checkpoint,
-        read_checkpoint_config,
-    )
     from services.segmenter.data.spec import open_dataset
-    from services.segmenter.inference import default_model_dir
     from services.segmenter.train.export import save_model_folder
+    from services.segmenter.train.stage import open_stage, stage_extra
 
-    src = Path(args.checkpoint) if args.checkpoint else default_model_dir()
-    out = Path(args.out)
-    if out.resolve() == src.resolve():
-        raise CliError(f"--out {out} is the checkpoint itself; write the new model elsewhere")
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    src, out, model, extra = open_stage(args)
+    model = model.float()
     torch.manual_seed(args.seed)
-    try:
-        model = load_checkpoint(src).float()
-        _, extra = read_checkpoint_config(src)
-    except CheckpointError as exc:
-        raise CliError(str(exc)) from exc
     if not hasattr(model, "add_presence_head"):
         raise CliError(f"{src}: only clipunetr models take a presence head")
     h, _ = model.config.native_size
@@ -348,18 +331,16 @@ def run_train_presence_command(args: argparse.Namespace) -> int:
         )
     except ValueError as exc:
         raise CliError(str(exc)) from exc
-    command = "promptservo " + " ".join(shlex.quote(a) for a in sys.argv[1:])
-    recipe = {k: v for k, v in vars(args).items() if k not in ("func", "quiet")}
-    recipe.update(data=data_spec, val=val_spec)
-    history = list(extra.get("history", []))
-    origin = args.checkpoint or f"{src.parent.name}/{src.name} (the default model)"
-    history.append({"stage": "train-presence", "from": origin, "command": command})
     payload = dataclasses.asdict(result)
-    extra = {
-        **{k: v for k, v in extra.items() if k not in ("dtype", "exported_from")},
-        "history": history,
-        "presence": {"recipe": recipe, **payload},
-    }
+    extra = stage_extra(
+        extra,
+        args,
+        src,
+        stage="train-presence",
+        key="presence",
+        report=payload,
+        recipe={"data": data_spec, "val": val_spec},
+    )
     save_model_folder(model, out, extra=extra, dtype="float32")
     (out / "presence.json").write_text(json.dumps(payload, indent=2) + "\n")
     v = result.val
