@@ -70,7 +70,6 @@ class Segmenter:
         self.cache_size = cache_size
         #: Empty the maps whose presence probability is below the model's threshold.
         self.presence_gate = bool(presence_gate) and model.has_presence
-        self.presence_threshold = float(getattr(model, "presence_threshold", 0.5))
         self._mean = torch.tensor(config.mean, device=self.device).view(1, 3, 1, 1)
         self._std = torch.tensor(config.std, device=self.device).view(1, 3, 1, 1)
         self._text: OrderedDict[str, torch.Tensor] = OrderedDict()
@@ -86,6 +85,11 @@ class Segmenter:
                     raise
                 log.warning("ONNX Runtime unavailable for this model (%s); using torch", exc)
                 self.backend = "torch"
+
+    @property
+    def presence_threshold(self) -> float:
+        """The model's: presence probabilities below it empty the map (when the gate is on)."""
+        return float(getattr(self.model, "presence_threshold", 0.5))
 
     def _pick_backend(self, backend: str) -> str:
         if backend not in ("auto", "torch", "onnx"):
