@@ -241,3 +241,18 @@ def test_segment_says_when_the_gate_emptied_a_map(tmp_path: Path, capsys, monkey
     folder = save_checkpoint(model, tmp_path / "present")
     assert main(argv[:2] + [str(folder)] + argv[3:]) == 0
     assert "above 0.5, presence 1.000" in capsys.readouterr().out
+
+
+def test_training_images_are_prepared_as_the_segmenter_prepares_them() -> None:
+    from types import SimpleNamespace
+
+    from services.segmenter.train.presence import _images
+
+    model = _micro()
+    rng = np.random.default_rng(3)
+    imgs = [rng.integers(0, 256, shape, dtype=np.uint8) for shape in ((40, 56, 3), (32, 32, 3))]
+    got = _images([SimpleNamespace(image=i) for i in imgs], (32, 32), model.config.mean,
+                  model.config.std)  # fmt: skip
+    want = Segmenter(model).preprocess(imgs)  # mixed sizes, one batch
+    assert got.shape == (2, 3, 32, 32)
+    assert torch.allclose(got, want, atol=1e-6)

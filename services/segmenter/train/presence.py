@@ -93,9 +93,15 @@ def presence_scores(
 
 
 def _images(samples: Sequence[Any], size: tuple[int, int], mean, std) -> torch.Tensor:
-    x = torch.from_numpy(np.stack([s.image for s in samples])).permute(0, 3, 1, 2).float() / 255.0
-    if tuple(x.shape[2:]) != tuple(size):
-        x = F.interpolate(x, size=size, mode="bilinear", align_corners=False, antialias=True)
+    """Normalised (B, 3, H, W) at ``size``; each image resized on its own (real datasets mix
+    sizes), as the ``Segmenter`` does."""
+    batch = []
+    for s in samples:
+        x = torch.from_numpy(np.ascontiguousarray(s.image)).permute(2, 0, 1)[None].float() / 255.0
+        if tuple(x.shape[2:]) != tuple(size):
+            x = F.interpolate(x, size=size, mode="bilinear", align_corners=False, antialias=True)
+        batch.append(x)
+    x = torch.cat(batch)
     m = torch.tensor(mean, dtype=torch.float32).view(1, 3, 1, 1)
     s = torch.tensor(std, dtype=torch.float32).view(1, 3, 1, 1)
     return (x - m) / s
