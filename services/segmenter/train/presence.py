@@ -139,6 +139,16 @@ def collect_features(
     size = cfg.native_size
     backbone = model.backbone
     tokens, view_of, prompt_of, labels, nonempty = [], [], [], [], []
+    cache: dict[str, torch.Tensor] = {}  # prompt -> text embedding, each encoded once
+
+    def embed(prompts: list[str]) -> torch.Tensor:
+        new = [p for p in dict.fromkeys(prompts) if p not in cache]
+        for i in range(0, len(new), 256):
+            chunk = new[i : i + 256]
+            emb = model.encode_text(model.tokenize(chunk).to(model.device)).float()
+            cache.update(zip(chunk, emb, strict=True))
+        return torch.stack([cache[p] for p in prompts])
+
     prompt_index: dict[str, int] = {}
     per_view = 1 if train else int(getattr(data, "per_view", 1))
     n_views = min(views, len(data) // per_view)
@@ -170,16 +180,9 @@ def collect_features(
             prompt_of += [prompt_index[p] for p in prompts]
             labels += [0.0 if s.kind == "negative" else 1.0 for s in group]
             if not train:
-                text = model.encode_text(model.tokenize(prompts).to(model.device))
-                fused = model.decode(x, feats, grid, text)[-1]
+                fused = model.decode(x, feats, grid, embed(prompts))[-1]
                 nonempty += (fused.amax(dim=(1, 2, 3)) >= 0.0).tolist()  # logit 0 = p 0.5
-    distinct = list(prompt_index)
-    emb = torch.cat(
-        [
-            model.encode_text(model.tokenize(distinct[i : i + 256]).to(model.device)).float().cpu()
-            for i in range(0, len(distinct), 256)
-        ]
-    )
+    emb = embed(list(prompt_index)).cpu()  # in index order
     return _Features(
         torch.cat(tokens),
         torch.tensor(view_of),
@@ -285,9 +288,9 @@ def run_train_presence_command(args: argparse.Namespace) -> int:
     from services.segmenter.train.export import save_model_folder
     from services.segmenter.train.stage import open_stage, stage_extra
 
+    torch.manual_seed(args.seed)  # before loading: the recipe's head init depends on it
     src, out, model, extra = open_stage(args)
     model = model.float()
-    torch.manual_seed(args.seed)
     if not hasattr(model, "add_presence_head"):
         raise CliError(f"{src}: only clipunetr models take a presence head")
     h, _ = model.config.native_size
