@@ -8,44 +8,36 @@
 # PYTHON_IMAGE       the base (python:3.11-slim; deploy/docker-setup.sh builds local/python:3.11
 #                    from Debian's packages where no registry can be reached)
 # TORCH_REQUIREMENTS extra pip requirements installed first, the segmenter's torch pin: e.g.
-#                    "torch==2.13.0+cpu torchvision==0.28.0" with those wheels in deploy/wheels/;
-#                    empty: pip's default torch (CUDA on Linux, for a GPU host)
+#                    "torch==2.13.0+cpu torchvision==0.28.0"; empty: pip's default torch (CUDA on
+#                    Linux, for a GPU host)
+# TORCH_FIND_LINKS   a folder URL pip also looks in (--find-links), where such a wheel lies: make
+#                    compose-test serves the host's CPU wheel over http://127.0.0.1 and builds the
+#                    segmenter on the host's network, so no wheel is ever copied into a layer
 # HEALTHCHECK_URL    what the HEALTHCHECK asks (default: /healthz of the metrics port 9100)
-# Only the segmenter's extra holds torch; the build stage checks that no other image has it.
+# Only the segmenter's extra holds torch; the install step checks that no other image has it.
+# One stage holds the virtual environment, so it is stored once on the build host (a build
+# stage copied into the runtime stage would store it twice). Every layer carries the label
+# io.promptservo.image, by which compose-test removes its own superseded images.
 # deploy/docker-compose.yml builds every image from here; tests/test_compose.py checks this file.
 
 ARG PYTHON_IMAGE=python:3.11-slim
 
-# ---- build: a virtual environment with one extra's dependencies, and the image's assets ------
-FROM ${PYTHON_IMAGE} AS build
+# ---- models: the shipped model for the segmenter image, an empty folder for the others -------
+FROM ${PYTHON_IMAGE} AS models
+ARG SERVICE=composer
+LABEL io.promptservo.image=${SERVICE}
+COPY models/ /stage/models/
+RUN if [ "${SERVICE}" != segmenter ]; then rm -rf /stage/models/*; fi
+
+# ---- the image -------------------------------------------------------------------------------
+FROM ${PYTHON_IMAGE}
 ARG SERVICE=composer
 ARG EXTRA=composer
 ARG ZENOH_VERSION=1.10.2
 ARG TORCH_REQUIREMENTS=
-ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
-WORKDIR /src
-COPY deploy/wheels/ /wheels/
-# pyproject.toml alone resolves the extra, so this layer is rebuilt only when it changes. The
-# project itself is not installed: its source is copied into the runtime stage, on PYTHONPATH.
-# The segmenter's torchvision (open_clip needs it) is PyPI's CUDA build even on CPU torch:
-# deploy/base/patch_torchvision.py makes it importable there (see that file).
-COPY pyproject.toml README.md deploy/base/patch_torchvision.py ./
-RUN python -m venv /opt/venv \
-    && /opt/venv/bin/pip install --find-links /wheels ${TORCH_REQUIREMENTS} \
-        "eclipse-zenoh==${ZENOH_VERSION}" ".[${EXTRA}]" \
-    && /opt/venv/bin/pip uninstall -y promptservo \
-    && if [ "${EXTRA}" = segmenter ]; then \
-        /opt/venv/bin/python patch_torchvision.py \
-        && /opt/venv/bin/python -c "import torch, open_clip; print('torch', torch.__version__)"; \
-    else ! /opt/venv/bin/python -c "import torch" 2>/dev/null; fi
-# The shipped model goes into the segmenter image only (the others get an empty folder).
-COPY models/ /stage/models/
-RUN if [ "${SERVICE}" != segmenter ]; then rm -rf /stage/models/*; fi
-
-# ---- runtime ---------------------------------------------------------------------------------
-FROM ${PYTHON_IMAGE}
-ARG SERVICE=composer
+ARG TORCH_FIND_LINKS=
 ARG HEALTHCHECK_URL=
+LABEL io.promptservo.image=${SERVICE}
 ENV PATH=/opt/venv/bin:$PATH \
     PYTHONPATH=/app \
     PYTHONUNBUFFERED=1 \
@@ -55,8 +47,23 @@ ENV PATH=/opt/venv/bin:$PATH \
     PROMPTSERVO_HEALTHCHECK_URL=${HEALTHCHECK_URL}
 RUN useradd --create-home --uid 10001 --user-group promptservo \
     && install -d -o promptservo -g promptservo /data
-COPY --from=build /opt/venv /opt/venv
-COPY --from=build /stage/models /app/models
+# pyproject.toml alone resolves the extra, so this layer is rebuilt only when it changes. The
+# project itself is not installed: its source is copied below, on PYTHONPATH.
+# The segmenter's torchvision (open_clip needs it) is PyPI's CUDA build even on CPU torch:
+# deploy/base/patch_torchvision.py makes it importable there (see that file).
+COPY pyproject.toml README.md deploy/base/patch_torchvision.py /tmp/build/
+RUN cd /tmp/build \
+    && python -m venv /opt/venv \
+    && export PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1 \
+    && /opt/venv/bin/pip install ${TORCH_FIND_LINKS:+--find-links "$TORCH_FIND_LINKS"} \
+        ${TORCH_REQUIREMENTS} "eclipse-zenoh==${ZENOH_VERSION}" ".[${EXTRA}]" \
+    && /opt/venv/bin/pip uninstall -y promptservo \
+    && if [ "${EXTRA}" = segmenter ]; then \
+        /opt/venv/bin/python patch_torchvision.py \
+        && /opt/venv/bin/python -c "import torch, open_clip; print('torch', torch.__version__)"; \
+    else ! /opt/venv/bin/python -c "import torch" 2>/dev/null; fi \
+    && cd / && rm -rf /tmp/build
+COPY --from=models /stage/models /app/models
 COPY deploy/healthcheck.py /usr/local/bin/promptservo-healthcheck
 COPY deploy/entrypoint.sh /usr/local/bin/promptservo-entrypoint
 COPY services /app/services

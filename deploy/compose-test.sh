@@ -5,8 +5,10 @@
 #      as root) and says which base images to build on (local ones when no registry answers).
 #      Where Docker cannot run, it fails loudly and so does this script, with status 3 (any
 #      other failure: 1 or 2), so that CI can skip only that case, printing why.
-#   2. Images: every image from deploy/Dockerfile (layer cache kept between runs); the
-#      segmenter with a CPU torch when a CPU wheel lies on local disk (pip's find-links).
+#   2. Images: every image from deploy/Dockerfile (layer cache kept between runs; the images
+#      that a rebuild superseded are removed, so repeated runs do not fill the disk); the
+#      segmenter with a CPU torch when a CPU wheel lies on local disk (pip's find-links), which
+#      a web server on the host's loopback hands to the build (no layer holds the wheel).
 #   3. Stack: deploy/docker-compose.yml (+ the local-router overlay where eclipse/zenoh cannot
 #      be pulled): drive one task through the gateway with an API key, tear down.
 #   4. Faults: deploy/docker-compose.mtls.yml (mutual TLS + ACL, two segmenters on a network
@@ -16,8 +18,9 @@
 # Environment: COMPOSE_GPU=1 adds deploy/docker-compose.gpu.yml to step 3;
 # COMPOSE_TEST_FAULTS=0 skips step 4; PROMPTSERVO_DOCKER_SETUP=0 skips the setup (your Docker);
 # PROMPTSERVO_GATEWAY_PORT / PROMPTSERVO_ROUTER_PORT pick the host ports (18000 / 17447);
-# COMPOSE_TEST_TIMEOUT bounds each startup and task, in seconds (300). Prints the seconds of
-# every step; everything it started is removed, pass or fail (images stay: the layer cache).
+# COMPOSE_TEST_TIMEOUT bounds each startup and task, in seconds (300); COMPOSE_TEST_MIN_FREE_GB
+# the free space it needs where Docker keeps its images (8). Prints the seconds of every step;
+# everything it started is removed, pass or fail (images stay: the layer cache).
 set -euo pipefail
 
 src="${BASH_SOURCE[0]}"
@@ -79,28 +82,39 @@ command -v python3 >/dev/null 2>&1 || fail "python3 is needed to drive the task 
 export DOCKER_BUILDKIT="${DOCKER_BUILDKIT:-0}"
 
 # ---- 2. the segmenter's torch ----------------------------------------------------------------
-# A CPU build of torch from a folder pip already knows (find-links), copied into the build
-# context (deploy/wheels/, git-ignored), with the torchvision that pairs with it.
+# A CPU build of torch from a folder pip already knows (find-links), with the torchvision that
+# pairs with it. The build reads it from a web server on the host's loopback (step 2 below), so
+# the segmenter builds on the host's network and no layer ever holds the wheel.
+torch_wheel=""
 if [[ -z "${PROMPTSERVO_TORCH_REQUIREMENTS:-}" ]]; then
     links="$(pip config list 2>/dev/null | sed -n "s/.*find-links='\(.*\)'/\1/p" | tr ' ' '\n')"
     links="$links"$'\n'"${PIP_FIND_LINKS:-}"
-    wheel=""
     while read -r dir; do
         [[ -n "$dir" && -d "$dir" ]] || continue
-        wheel="$(ls "$dir"/torch-*+cpu-cp311-*.whl 2>/dev/null | sort -V | tail -n 1)"
-        [[ -n "$wheel" ]] && break
+        torch_wheel="$(ls "$dir"/torch-*+cpu-cp311-*.whl 2>/dev/null | sort -V | tail -n 1)"
+        [[ -n "$torch_wheel" ]] && break
     done <<<"$links"
-    if [[ -n "$wheel" ]]; then
-        version="$(basename "$wheel" | cut -d- -f2)"               # 2.13.0+cpu
+    if [[ -n "$torch_wheel" ]]; then
+        version="$(basename "$torch_wheel" | cut -d- -f2)"         # 2.13.0+cpu
         minor="$(echo "$version" | cut -d. -f2)"
         tv="0.$((minor + 15)).0"                                     # torch 2.13 <-> torchvision 0.28
-        cmp -s "$wheel" "$here/wheels/$(basename "$wheel")" || cp "$wheel" "$here/wheels/"
         export PROMPTSERVO_TORCH_REQUIREMENTS="torch==$version torchvision==$tv"
     else
         say "no CPU torch wheel on local disk: the segmenter gets PyPI's torch (a CUDA build)"
     fi
 fi
 say "segmenter torch: ${PROMPTSERVO_TORCH_REQUIREMENTS:-PyPI default}"
+
+# Room for the images: a full build writes about 4 GB; a full disk fails halfway through pip.
+docker_root="$(docker info --format '{{.DockerRootDir}}' 2>/dev/null || echo /var/lib/docker)"
+min_free_gb="${COMPOSE_TEST_MIN_FREE_GB:-8}"
+free_kb="$(df -Pk "$docker_root" 2>/dev/null | awk 'NR == 2 { print $4 }')"
+if [[ -n "$free_kb" ]] && ((free_kb < min_free_gb * 1024 * 1024)); then
+    fail "only $((free_kb / 1024 / 1024)) GB free in $docker_root; building the images needs \
+$min_free_gb GB (COMPOSE_TEST_MIN_FREE_GB). Free some: 'docker system df' shows what Docker holds, \
+'docker image prune' removes untagged images."
+fi
+say "$((${free_kb:-0} / 1024 / 1024)) GB free in $docker_root"
 
 tmp="$(mktemp -d)"
 chmod 700 "$tmp"  # private folder; the files inside must be readable by the container's user
@@ -129,6 +143,39 @@ faults_compose() {
         -f "$here/docker-compose.mtls.yml" "$@"
 }
 
+# The images a rebuild superseded (untagged now) and what a failed build left: only this
+# project's (label io.promptservo.image), never a stopped container of a compose project.
+prune_superseded() {
+    docker container prune -f --filter label=io.promptservo.image \
+        --filter 'label!=com.docker.compose.project' >/dev/null 2>&1 || true
+    docker image prune -f --filter label=io.promptservo.image >/dev/null 2>&1 || true
+}
+wheel_server_pid=""
+# Serves only the torch wheel, on the loopback, while the images build.
+start_wheel_server() {
+    [[ -n "$torch_wheel" ]] || return 0
+    mkdir -p "$tmp/wheels"
+    ln -sf "$torch_wheel" "$tmp/wheels/"
+    local port
+    port="$(python3 -c 'import socket; s = socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')"
+    python3 -m http.server --bind 127.0.0.1 --directory "$tmp/wheels" "$port" >"$tmp/wheels.log" 2>&1 &
+    wheel_server_pid=$!
+    for _ in $(seq 50); do
+        python3 -c "import urllib.request; urllib.request.urlopen('http://127.0.0.1:$port/')" \
+            2>/dev/null && break
+        sleep 0.1
+    done
+    export PROMPTSERVO_TORCH_FIND_LINKS="http://127.0.0.1:$port/" PROMPTSERVO_BUILD_NETWORK=host
+    say "the torch wheel is served at $PROMPTSERVO_TORCH_FIND_LINKS for the segmenter's build"
+}
+stop_wheel_server() {
+    if [[ -n "$wheel_server_pid" ]]; then
+        kill "$wheel_server_pid" 2>/dev/null || true
+        wait "$wheel_server_pid" 2>/dev/null || true
+        wheel_server_pid=""
+    fi
+}
+
 cleanup() {
     local rc=$?
     if [[ $rc -ne 0 ]]; then
@@ -141,6 +188,8 @@ cleanup() {
     echo "compose-test: tearing down" >&2
     compose down --volumes --remove-orphans --timeout 20 >&2 2>/dev/null || true
     faults_compose down --volumes --remove-orphans --timeout 20 >&2 2>/dev/null || true
+    stop_wheel_server
+    prune_superseded
     rm -rf "$tmp"
     echo "compose-test: $([[ $rc -eq 0 ]] && echo passed || echo FAILED) in $((SECONDS - t_start)) s" >&2
     exit "$rc"
@@ -151,8 +200,13 @@ trap 'exit 130' INT
 
 # ---- 2. images ------------------------------------------------------------------------------
 step "building the images (base ${PROMPTSERVO_PYTHON_IMAGE:-python:3.11-slim})"
+prune_superseded
+start_wheel_server
 compose build
+stop_wheel_server
+prune_superseded
 docker images --format '{{.Repository}}:{{.Tag}} {{.Size}}' | grep '^promptservo/' | sort >&2
+docker system df >&2
 
 # ---- 3. the stack ---------------------------------------------------------------------------
 step "starting the stack and waiting until every service is healthy"

@@ -19,8 +19,9 @@ name: promptservo
 
 # Every image builds from the one deploy/Dockerfile; its build arguments pick the service, its
 # pyproject extra and the base (PROMPTSERVO_PYTHON_IMAGE, default python:3.11-slim; the
-# segmenter's torch: PROMPTSERVO_TORCH_REQUIREMENTS, default PyPI's). Where eclipse/zenoh cannot
-# be pulled, deploy/docker-compose.local-router.yml swaps in the project's own router.
+# segmenter's torch: PROMPTSERVO_TORCH_REQUIREMENTS, default PyPI's, and a folder URL where pip
+# also looks for it, PROMPTSERVO_TORCH_FIND_LINKS). Where eclipse/zenoh cannot be pulled,
+# deploy/docker-compose.local-router.yml swaps in the project's own router.
 
 x-build-args: &build-args
   ZENOH_VERSION: 1.10.2
@@ -65,11 +66,14 @@ services:
     build:
       context: ..
       dockerfile: deploy/Dockerfile
+      # make compose-test: `host`, to reach the torch wheel it serves on the host's loopback
+      network: ${PROMPTSERVO_BUILD_NETWORK:-default}
       args:
         <<: *build-args
         SERVICE: segmenter
         EXTRA: segmenter
         TORCH_REQUIREMENTS: ${PROMPTSERVO_TORCH_REQUIREMENTS:-}
+        TORCH_FIND_LINKS: ${PROMPTSERVO_TORCH_FIND_LINKS:-}
     image: promptservo/segmenter:latest
     # The shipped model baked into the image (models/tabletop-tiny); no --instance, so every
     # replica of `--scale segmenter=N` names itself segmenter-<container>-<pid>.

@@ -36,6 +36,7 @@ from services.bus.messages import (
     ServiceInfo,
     TaskSpec,
     TaskStatus,
+    absence_reason,
     decode,
     decode_png,
     encode,
@@ -133,6 +134,8 @@ def samples() -> dict[str, Message]:
             task_id="t-1",
             infer_ms=7.25,
             batch=3,
+            presence=0.0412,
+            presence_threshold=0.138,
         ),
         "mask-raw": MaskFrame(
             robot="arm-1",
@@ -212,6 +215,16 @@ def samples() -> dict[str, Message]:
             prompt="the blue cup",
             segmenter="seg-0",
             latency_ms=31.0,
+        ),
+        "segment-reply-judged": SegmentReply(
+            frame_id=81,
+            request_frame_id=71,
+            prob=np.zeros((4, 6), np.uint8),
+            prompt="a stapler",
+            segmenter="seg-0",
+            latency_ms=29.0,
+            presence=0.5,
+            presence_threshold=0.5,
         ),
     }
     return out
@@ -326,6 +339,31 @@ def test_joint_state_verdict_needs_its_task_and_a_known_value() -> None:
         JointState(robot="arm-1", frame_id=1, q=[0.0], task_id="t", verdict="maybe")  # type: ignore[arg-type]
 
 
+def test_presence_travels_with_the_mask_and_says_why_a_map_is_empty() -> None:
+    # MaskFrame v3 / SegmentReply v2: the model's judgement that the referent is in view
+    assert (MaskFrame.VERSION, SegmentReply.VERSION) == (3, 2)
+    back = decode(encode(SAMPLES["mask-png"]), MaskFrame)
+    assert (back.presence, back.presence_threshold) == (0.0412, 0.138)
+    why = absence_reason(back)
+    assert why == "the segmenter judged 'the yellow banana' not in view (presence 0.041 < 0.138)"
+    assert absence_reason(SAMPLES["mask-raw"]) is None  # no presence head: nothing judged
+    assert absence_reason(mask(presence=0.138, presence_threshold=0.138)) is None  # at: present
+    reply = decode(encode(SAMPLES["segment-reply-judged"]), SegmentReply)
+    assert absence_reason(reply) is None and reply.presence == 0.5
+    assert "not in view" in (absence_reason(mask(presence=0.0, presence_threshold=1.0)) or "")
+    # a v2 producer (no presence fields) is refused by name, not misread
+    older = reframe(encode(SAMPLES["mask-raw"]), lambda h: h.update(version=2))
+    with pytest.raises(ContractError, match="mask v2 but this consumer speaks mask v3"):
+        decode(older, MaskFrame)
+    # a hostile payload: presence smuggled in as NaN or out of range is refused on decode
+    for bad in (float("nan"), 2.0, -0.5, True):
+        payload = reframe(
+            encode(SAMPLES["mask-png"]), lambda h, v=bad: h["fields"].update(presence=v)
+        )
+        with pytest.raises(ContractError):
+            decode(payload, MaskFrame)
+
+
 def test_wrong_type_is_refused() -> None:
     payload = encode(SAMPLES["joints-full"])
     with pytest.raises(ContractError) as exc:
@@ -428,6 +466,12 @@ def test_off_schema_payload_is_refused(
         (lambda: mask(latency_ms=float("nan")), "latency_ms must be finite"),
         (lambda: mask(infer_ms=-1.0), "infer_ms must be >= 0"),
         (lambda: mask(batch=0), "batch must be >= 1"),
+        (lambda: mask(presence=float("nan"), presence_threshold=0.1), "presence must be finite"),
+        (lambda: mask(presence=1.5, presence_threshold=0.1), r"probability in \[0, 1\]"),
+        (lambda: mask(presence=0.2, presence_threshold=-0.1), r"threshold must be a probability"),
+        (lambda: mask(presence=0.2), "travel together"),
+        (lambda: mask(presence_threshold=0.2), "travel together"),
+        (lambda: mask(presence="0.2", presence_threshold=0.2), "must be a number"),
         (
             lambda: Constraints(
                 robot="a", frame_id=0, source_frame_id=0, found=True, error=[1, 2], labels=("a",)

@@ -649,6 +649,33 @@ def test_dependencies_wait_for_a_healthy_router_and_every_service_has_a_health_c
         visit(name, ())
 
 
+def test_the_virtual_environment_is_stored_once_and_no_layer_holds_a_wheel() -> None:
+    """A build stage copied into the runtime stage stored each venv twice on the build host (the
+    disk filled up in CI); the torch wheel travels over the host's loopback, not in a layer."""
+    df = Dockerfile.read(DOCKERFILE)
+    runs = df.final("RUN")
+    assert any("python -m venv /opt/venv" in r for r in runs), "the venv is made in the image"
+    assert not any("/opt/venv" in c for c in df.all("COPY")), "no stage copies a venv"
+    assert not any("wheels" in c or c.endswith(".whl") for c in df.context_sources())
+    starts = [i for i, (kw, _) in enumerate(df.instructions) if kw == "FROM"]
+    for a, b in zip(starts, [*starts[1:], len(df.instructions)], strict=True):
+        labels = [rest for kw, rest in df.instructions[a:b] if kw == "LABEL"]
+        assert "io.promptservo.image=${SERVICE}" in labels, "every stage is labelled"
+    install = next(r for r in runs if "pip install" in r)
+    assert '${TORCH_FIND_LINKS:+--find-links "$TORCH_FIND_LINKS"}' in install
+    build = service("segmenter")["build"]
+    assert build["network"] == "default" and build["args"]["TORCH_FIND_LINKS"] == ""  # unset
+    raw = COMPOSE.read_text()
+    assert "network: ${PROMPTSERVO_BUILD_NETWORK:-default}" in raw
+    assert "TORCH_FIND_LINKS: ${PROMPTSERVO_TORCH_FIND_LINKS:-}" in raw
+    for name in SERVICES:
+        if name != "segmenter":
+            assert "network" not in service(name)["build"], f"{name} builds on Docker's network"
+    script = (DEPLOY / "compose-test.sh").read_text()
+    prunes = [line.strip() for line in script.splitlines() if " prune " in line]
+    assert prunes and all("--filter label=io.promptservo.image" in p for p in prunes), prunes
+
+
 def test_the_segmenter_runs_the_baked_in_model() -> None:
     from services.segmenter.inference import DEFAULT_MODEL_DIR
 
@@ -658,7 +685,7 @@ def test_the_segmenter_runs_the_baked_in_model() -> None:
     # the code finds its model next to services/: in the image, /app/models/<name>
     app = PurePosixPath(df.copies_inverse()["services"])
     model = app.parent / DEFAULT_MODEL_DIR.relative_to(ROOT).as_posix()
-    assert "COPY --from=build /stage/models /app/models" in [f"COPY {c}" for c in df.final("COPY")]
+    assert "COPY --from=models /stage/models /app/models" in [f"COPY {c}" for c in df.final("COPY")]
     assert "models/ /stage/models/" in df.all("COPY")
     assert any(
         '[ "${SERVICE}" != segmenter ]' in r and "rm -rf /stage/models/*" in r

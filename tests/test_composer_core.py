@@ -3,6 +3,8 @@ per-robot core that the service and the sim's harness share, and the wire form b
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -100,3 +102,24 @@ def test_the_wire_form_round_trips_what_the_overlay_draws(names: tuple[str, ...]
     assert np.allclose(twice.keypoints.points["target"], 2 * comp.keypoints.points["target"])
     lost = from_message(to_message(mask, compose(np.zeros((H, W), np.float32), names), 8))
     assert not lost.found and lost.raw is None and lost.reason.startswith("target lost")
+
+
+def test_a_map_emptied_by_the_presence_gate_says_the_model_judged_the_referent_absent() -> None:
+    core = ComposerCore()
+    core.on_task(TaskSpec(robot="r1", frame_id=0, task_id="t1", prompt="a stapler"))
+    empty = np.zeros((H, W), np.float32)
+
+    def judged(prob: np.ndarray, presence: float) -> MaskFrame:
+        return replace(_mask(prob), prompt="a stapler", presence=presence, presence_threshold=0.138)
+
+    comp = core.compose(judged(empty, 0.021))
+    assert not comp.found
+    assert comp.reason == "the segmenter judged 'a stapler' not in view (presence 0.021 < 0.138)"
+    wire = to_message(judged(empty, 0.021), comp, frame_id=9)
+    assert wire.reason.startswith("target lost: the segmenter judged 'a stapler' not in view")
+    # judged present yet empty (a map thresholded away): the geometric reason stands
+    assert "no pixels above" in core.compose(judged(empty, 0.6)).reason
+    # without a presence head nothing is judged: the same empty map, the geometric reason
+    assert "no pixels above" in core.compose(_mask(empty)).reason
+    # a visible target is composed whatever presence says (the gate, not the composer, decides)
+    assert core.compose(judged(_bar(), 0.01)).found

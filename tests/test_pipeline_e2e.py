@@ -432,9 +432,11 @@ def test_tiny_checkpoint_plumbing_masks_constraints_status_cancel(tmp_path: Path
     from services.segmenter.model.registry import build_model
 
     torch.manual_seed(0)
-    ckpt = save_checkpoint(
-        build_model("clipunetr", "tabletop-micro", input_size=64), tmp_path / "m"
+    # with a presence head whose threshold (0) lets every map through: its judgement travels
+    model = build_model(
+        "clipunetr", "tabletop-micro", input_size=64, presence=8, presence_threshold=0.0
     )
+    ckpt = save_checkpoint(model, tmp_path / "m")
     stack = start_stack(tmp_path, [["--checkpoint", str(ckpt)]], ["seg-tiny"], timeout=110)
     masks = FifoSubscriber(stack.session, keys.mask_key("robot-0"), MaskFrame)
     cons = FifoSubscriber(stack.session, keys.constraints_key("robot-0"), Constraints)
@@ -452,6 +454,8 @@ def test_tiny_checkpoint_plumbing_masks_constraints_status_cancel(tmp_path: Path
         assert {m.task_id for m in got_m} == {tid} and {c.task_id for c in got_c} == {tid}
         assert got_m[0].prompt == "the red marker" and got_m[0].segmenter == "seg-tiny"
         assert got_m[0].prob.shape == (224, 224)
+        assert all(m.presence is not None and 0.0 <= m.presence <= 1.0 for m in got_m)
+        assert {m.presence_threshold for m in got_m} == {0.0}
         assert all(c.found or c.reason.startswith("target lost") for c in got_c)
         code, task = http("GET", f"{stack.base}/v1/tasks/{tid}")
         assert code == 200 and task["state"] != "queued"

@@ -105,6 +105,26 @@ def test_multipart_upload_returns_the_mask_png_of_the_input_size(
     assert np.array_equal(sent.image, img)
 
 
+def test_a_referent_judged_absent_says_so_in_the_headers(
+    client: TestClient, bus: InMemoryBus
+) -> None:
+    def judged(req: SegmentRequest) -> SegmentReply:
+        return SegmentReply(
+            frame_id=1, request_frame_id=req.frame_id, prob=np.zeros(req.image.shape[:2], np.uint8),
+            prompt=req.prompt, segmenter="seg-a", latency_ms=2.0, presence=0.0312,
+            presence_threshold=0.138,
+        )  # fmt: skip
+
+    bus.serve_segment("seg-a", judged)
+    r = upload(client, png_bytes(picture()), "a stapler")
+    assert r.status_code == 200, r.text
+    assert r.headers["x-presence"] == "0.0312" and r.headers["x-presence-threshold"] == "0.1380"
+    assert r.headers["x-presence-verdict"] == "absent" and not decode_png(r.content).any()
+    bus.serve_segment("seg-a", brightness)  # a model without a presence head: no such headers
+    r = upload(client, png_bytes(picture()), "a stapler")
+    assert r.status_code == 200 and "x-presence" not in r.headers
+
+
 def test_raw_body_upload_with_the_prompt_in_the_query(client: TestClient, bus: InMemoryBus) -> None:
     bus.serve_segment("seg-a", brightness)
     img = picture(31, 17, seed=2)
@@ -290,9 +310,12 @@ def test_over_zenoh_the_segmenter_answers_with_its_model(tmp_path: Path) -> None
     from services.segmenter.service import model_predictor, serialised, serve_segment
 
     torch.manual_seed(0)
-    ckpt = save_checkpoint(
-        build_model("clipunetr", "tabletop-micro", input_size=32), tmp_path / "micro"
+    # a presence head with threshold 0: every referent judged present, so the maps stay as the
+    # decoder made them and the judgement travels in the headers
+    model = build_model(
+        "clipunetr", "tabletop-micro", input_size=32, presence=8, presence_threshold=0.0
     )
+    ckpt = save_checkpoint(model, tmp_path / "micro")
     predictor = serialised(model_predictor(str(ckpt), "cpu", 2))
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     router = open_router([endpoint])
@@ -314,10 +337,15 @@ def test_over_zenoh_the_segmenter_answers_with_its_model(tmp_path: Path) -> None
             assert r.headers["x-segmenter"] == "seg-model"
             mask = decode_png(r.content)
             assert mask.shape == (50, 70)
-            direct = Segmenter.load(ckpt, device="cpu").predict([img], ["the yellow banana"])[0]
+            local = Segmenter.load(ckpt, device="cpu")
+            (direct,), (presence,) = local.predict_scored([img], ["the yellow banana"])
             expect = np.clip(np.rint(direct * 255), 0, 255).astype(np.uint8)
             assert np.abs(mask.astype(int) - expect.astype(int)).max() <= 1
             assert mask.std() > 0  # a real map, not a constant
+            assert presence is not None
+            assert float(r.headers["x-presence"]) == pytest.approx(presence, abs=1e-4)
+            assert r.headers["x-presence-threshold"] == "0.0000"
+            assert r.headers["x-presence-verdict"] == "present"
 
             tokens[0].undeclare()
             tokens = [declare_liveliness(seg, "segmenter", "seg-oracle")]

@@ -14,6 +14,7 @@ import pytest
 
 from services.bus.messages import CameraFrame
 from services.cli import CliError
+from services.segmenter.masks import Presence
 from services.sim import cli as sim_cli
 from services.sim.loop import GroundTruth, LoopConfig, OracleSegmenter, run_grasp
 from services.sim.robot import SimRobot
@@ -109,6 +110,45 @@ def test_the_referent_comes_from_the_world_grammar_without_target() -> None:
     unknown = run_grasp(gs, WrongSegmenter(), LoopConfig(max_steps=60), prompt="0")
     assert unknown.verdict.referent_status == "unknown" and unknown.correct is None
     assert unknown.verdict.grasped.startswith("pepper") and "unknown" in unknown.reason
+
+
+class JudgingOracle(OracleSegmenter):
+    """Ground truth with a presence judgement, as a model with a presence head sends: present
+    exactly when the referent is visible (the map is empty otherwise, as the gate makes it)."""
+
+    def __call__(self, frame: CameraFrame, prompt: str, truth: GroundTruth):
+        prob = super().__call__(frame, prompt, truth)
+        return prob, Presence(0.9 if prob.max() > 0.5 else 0.02, 0.25)
+
+
+def test_an_absent_referent_ends_the_task_saying_the_model_judged_it_not_in_view() -> None:
+    gs = sample_grasp_scene(SEED)
+    absent = run_grasp(gs, JudgingOracle(), LoopConfig(max_steps=30), prompt="a pair of scissors")
+    assert absent.failure == "target_lost" and absent.verdict.grasped is None
+    assert "judged 'a pair of scissors' not in view (presence 0.020 < 0.250)" in absent.reason
+    assert absent.steps <= 12  # a bounded look: a handful of frames, not max_steps
+    present = run_grasp(gs, JudgingOracle(), LoopConfig(max_steps=60), target=TARGET)
+    assert present.correct is True and "not in view" not in present.reason
+
+
+def test_a_model_with_a_presence_head_gates_the_loop_through_the_real_segmenter(
+    tmp_path: Path, capsys
+) -> None:
+    torch = pytest.importorskip("torch")
+    from services.segmenter import build_model
+    from services.segmenter.checkpoint import save_checkpoint
+
+    torch.manual_seed(0)
+    # threshold 1: every prompt is judged absent, so every map is emptied by the gate
+    model = build_model("clipunetr", backbone="tabletop-micro", presence=8, presence_threshold=1.0)
+    folder = save_checkpoint(model, tmp_path / "m")
+    argv = ["sim", "run", "--scene", f"seed:{SEED}", "--target", TARGET, "--segmenter",
+            str(folder), "--max-steps", "20", "--json"]  # fmt: skip
+    code = sim(argv)
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert code == 1 and out["failure"] == "target_lost", out
+    assert "the segmenter judged 'the yellow lemon' not in view (presence " in out["reason"]
+    assert "< 1.000)" in out["reason"]
 
 
 def test_analytic_controller_converges_and_is_faster_than_probing(oracle_runs) -> None:

@@ -91,6 +91,7 @@ __all__ = [
     "TaskSpec",
     "TaskState",
     "TaskStatus",
+    "absence_reason",
     "decode",
     "decode_png",
     "encode",
@@ -226,11 +227,13 @@ class MaskFrame(Message):
 
     Version 2 adds ``infer_ms`` and ``batch``: the forward pass that made the mask, as the
     segmenter timed it, and how many frames (robots) it segmented at once, so that a
-    consumer can tell inference from queueing and the bus in ``latency_ms``.
+    consumer can tell inference from queueing and the bus in ``latency_ms``. Version 3 adds
+    ``presence`` and ``presence_threshold``: the model's judgement that the prompt's referent
+    is in view, so that an empty map can say "judged not in view" rather than only "empty".
     """
 
     TYPE: ClassVar[str] = "mask"
-    VERSION: ClassVar[int] = 2
+    VERSION: ClassVar[int] = 3
     ARRAYS: ClassVar[Mapping[str, ArraySpec]] = {"prob": ArraySpec(_U1, (2,), image=True)}
 
     source_frame_id: int
@@ -247,9 +250,15 @@ class MaskFrame(Message):
     """The forward pass (model or oracle) that made this mask, in ms; None when not timed."""
     batch: int = 1
     """Frames segmented in that forward pass."""
+    presence: float | None = None
+    """Probability in [0, 1] that the prompt's referent is in view (the model's presence head);
+    None for a model without one, or the oracle."""
+    presence_threshold: float | None = None
+    """Below this ``presence`` the segmenter empties the map; sent with ``presence``."""
 
     def _validate(self) -> None:
         self._set("source_frame_id", _int(self.source_frame_id, "MaskFrame.source_frame_id"))
+        _presence(self, "MaskFrame")
         self._set("infer_ms", _real(self.infer_ms, "MaskFrame.infer_ms", optional=True))
         if self.infer_ms is not None and self.infer_ms < 0:
             raise ContractError(f"MaskFrame.infer_ms must be >= 0, got {self.infer_ms}")
@@ -260,6 +269,29 @@ class MaskFrame(Message):
         self._set("latency_ms", _real(self.latency_ms, "MaskFrame.latency_ms"))
         self._set("task_id", _ident(self.task_id, "task id", optional=True))
         _image_encoding(self)
+
+
+def _presence(msg: MaskFrame | SegmentReply, owner: str) -> None:
+    """``presence`` and ``presence_threshold``: both None, or both probabilities in [0, 1]."""
+    for name in ("presence", "presence_threshold"):
+        value = _real(getattr(msg, name), f"{owner}.{name}", optional=True)
+        if value is not None and not 0.0 <= value <= 1.0:
+            raise ContractError(f"{owner}.{name} must be a probability in [0, 1], got {value}")
+        msg._set(name, value)
+    if (msg.presence is None) != (msg.presence_threshold is None):
+        raise ContractError(
+            f"{owner}.presence and {owner}.presence_threshold travel together: send both "
+            f"or neither (got {msg.presence} and {msg.presence_threshold})"
+        )
+
+
+def absence_reason(msg: MaskFrame | SegmentReply) -> str | None:
+    """Why the map is empty when the model judged the prompt's referent not in view (its
+    presence below the threshold), in words a person can act on; None otherwise."""
+    p, t = msg.presence, msg.presence_threshold
+    if p is None or t is None or p >= t:
+        return None
+    return f"the segmenter judged {msg.prompt!r} not in view (presence {p:.3f} < {t:.3f})"
 
 
 Segment = tuple[str, tuple[float, ...], tuple[float, ...]]
@@ -513,10 +545,13 @@ class SegmentRequest(Message):
 
 @_message
 class SegmentReply(Message):
-    """The answer to a :class:`SegmentRequest`: probability x 255 as uint8 HxW."""
+    """The answer to a :class:`SegmentRequest`: probability x 255 as uint8 HxW.
+
+    Version 2 adds ``presence`` and ``presence_threshold``, as :class:`MaskFrame` v3.
+    """
 
     TYPE: ClassVar[str] = "segment_reply"
-    VERSION: ClassVar[int] = 1
+    VERSION: ClassVar[int] = 2
     ARRAYS: ClassVar[Mapping[str, ArraySpec]] = {"prob": ArraySpec(_U1, (2,), image=True)}
     ROBOT_REQUIRED: ClassVar[bool] = False
 
@@ -527,9 +562,14 @@ class SegmentReply(Message):
     segmenter: str
     latency_ms: float
     encoding: ImageEncoding = "png"
+    presence: float | None = None
+    """As :attr:`MaskFrame.presence`."""
+    presence_threshold: float | None = None
+    """As :attr:`MaskFrame.presence_threshold`."""
 
     def _validate(self) -> None:
         self._set("request_frame_id", _int(self.request_frame_id, "request_frame_id"))
+        _presence(self, "SegmentReply")
         self._set("prompt", _str(self.prompt, "SegmentReply.prompt"))
         self._set("segmenter", _ident(self.segmenter, "segmenter instance id"))
         self._set("latency_ms", _real(self.latency_ms, "SegmentReply.latency_ms"))

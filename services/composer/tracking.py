@@ -10,12 +10,12 @@ the same way. No bus, no clocks, no logging: what is worth logging is returned a
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Final
 
 import numpy as np
 
-from services.bus.messages import MaskFrame, TaskSpec
+from services.bus.messages import MaskFrame, TaskSpec, absence_reason
 from services.composer.constraints import Composition, Heuristics, compose
 from services.composer.registry import DEFAULT_CONSTRAINTS, KINDS, LINE_CONSTRAINTS
 
@@ -120,7 +120,8 @@ class ComposerCore:
         """The composition of one mask, with the robot's task state carried forward.
 
         The first frame where the target is seen decides the constraint set
-        (:func:`select_constraints`).
+        (:func:`select_constraints`). A target not found in a map that the segmenter emptied
+        because it judged the referent not in view says so (:func:`absence_reason`).
         """
         names = self._tasks.get(mask.task_id or "")
         if names is None:
@@ -145,6 +146,8 @@ class ComposerCore:
                 comp = self._compose(prob, chosen, track)
         if comp.features is not None:
             track.direction, track.point = comp.features.direction, comp.features.point
+        if not comp.found and (why := absence_reason(mask)) is not None:
+            comp = replace(comp, reason=why)
         return comp
 
     def _compose(self, prob: np.ndarray, names: tuple[str, ...], track: _Track) -> Composition:

@@ -170,6 +170,13 @@ def segment_image(
         "X-Segment-Latency-Ms": f"{reply.latency_ms:.1f}",
         "X-Mask-Size": f"{w}x{h}",
     }
+    if reply.presence is not None and reply.presence_threshold is not None:
+        # the model's judgement that the prompt's referent is in view (a model with a presence
+        # head): below the threshold the mask is empty, and X-Presence-Verdict says so
+        headers["X-Presence"] = f"{reply.presence:.4f}"
+        headers["X-Presence-Threshold"] = f"{reply.presence_threshold:.4f}"
+        present = reply.presence >= reply.presence_threshold
+        headers["X-Presence-Verdict"] = "present" if present else "absent"
     return encode_png(reply.prob), headers
 
 
@@ -288,7 +295,10 @@ router = APIRouter()
             "content": {"image/png": {"schema": {"type": "string", "format": "binary"}}},
             "description": (
                 "The mask: 8-bit gray PNG of the input's size, probability x 255. Headers "
-                "X-Segmenter (instance), X-Segment-Latency-Ms, X-Mask-Size (WxH)."
+                "X-Segmenter (instance), X-Segment-Latency-Ms, X-Mask-Size (WxH); from a model "
+                "with a presence head also X-Presence (the probability that the prompt's "
+                "referent is in view), X-Presence-Threshold and X-Presence-Verdict (present "
+                "or absent; an absent one's mask is empty)."
             ),
         },
         400: {"description": "Content-Length is not a number"},

@@ -1,13 +1,28 @@
 """A probability map as the bus's :class:`~services.bus.messages.MaskFrame`: the one rule (×255,
-rounded, clipped) the segmenter service and the sim's in-process harness share. Pure numpy."""
+rounded, clipped) the segmenter service and the sim's in-process harness share, and the model's
+presence judgement that travels with it. Pure numpy."""
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import numpy as np
 
 from services.bus.messages import CameraFrame, MaskFrame
 
-__all__ = ["mask_frame", "quantise"]
+__all__ = ["Presence", "mask_frame", "quantise"]
+
+
+class Presence(NamedTuple):
+    """The model's judgement that a prompt's referent is in view: ``probability`` (its presence
+    head's sigmoid) and the ``threshold`` below which the segmenter empties the map."""
+
+    probability: float
+    threshold: float
+
+    @property
+    def absent(self) -> bool:
+        return self.probability < self.threshold
 
 
 def quantise(prob: np.ndarray) -> np.ndarray:
@@ -28,9 +43,11 @@ def mask_frame(
     encoding: str = "png",
     infer_ms: float | None = None,
     batch: int = 1,
+    presence: Presence | None = None,
 ) -> MaskFrame:
     """The mask of ``frame`` for ``prompt``; ``done_ns`` is when the forward pass ended,
-    ``infer_ms`` how long it took and ``batch`` how many frames it held."""
+    ``infer_ms`` how long it took, ``batch`` how many frames it held and ``presence`` the
+    model's judgement (None: it has no presence head)."""
     return MaskFrame(
         robot=frame.robot,
         frame_id=frame_id,
@@ -45,4 +62,6 @@ def mask_frame(
         encoding=encoding,  # type: ignore[arg-type]
         infer_ms=infer_ms,
         batch=batch,
+        presence=None if presence is None else presence.probability,
+        presence_threshold=None if presence is None else presence.threshold,
     )

@@ -73,7 +73,7 @@ from services.bus.runtime import (
     request,
 )
 from services.bus.session import BusSettings, add_bus_arguments, open_session
-from services.segmenter.masks import mask_frame
+from services.segmenter.masks import Presence, mask_frame
 
 __all__ = [
     "SERVICE",
@@ -90,8 +90,11 @@ __all__ = [
 SERVICE = "segmenter"
 log = logging.getLogger("promptservo.segmenter")
 
-Predictor = Callable[[list[CameraFrame], list[str]], list[np.ndarray]]
-"""Frames + prompts -> float32 probability maps in [0, 1], one per frame."""
+Predictions = tuple[list[np.ndarray], list[Presence | None]]
+"""Float32 probability maps in [0, 1], one per frame, and each prompt's presence judgement
+(None where the model has no presence head, and for the oracle)."""
+Predictor = Callable[[list[CameraFrame], list[str]], Predictions]
+"""Frames + prompts -> :data:`Predictions`."""
 
 
 @dataclass(frozen=True)
@@ -248,8 +251,10 @@ def model_predictor(checkpoint: str | None, device: str, batch_size: int) -> Pre
     seg = Segmenter.load(path, device=device, batch_size=batch_size)
     log.info("model %s loaded on %s (input %s)", path, device, seg.size)
 
-    def predict(frames: list[CameraFrame], prompts: list[str]) -> list[np.ndarray]:
-        return seg.predict([f.image for f in frames], prompts)
+    def predict(frames: list[CameraFrame], prompts: list[str]) -> Predictions:
+        probs, scores = seg.predict_scored([f.image for f in frames], prompts)
+        threshold = seg.presence_threshold
+        return probs, [None if p is None else Presence(p, threshold) for p in scores]
 
     return predict
 
@@ -259,7 +264,7 @@ def oracle_predictor(session: object, timeout: float = 2.0) -> Predictor:
     :func:`services.bus.keys.oracle_key`, which the sim answers)."""
     from services.bus.keys import oracle_key
 
-    def predict(frames: list[CameraFrame], prompts: list[str]) -> list[np.ndarray]:
+    def predict(frames: list[CameraFrame], prompts: list[str]) -> Predictions:
         out = []
         for f, p in zip(frames, prompts, strict=True):
             req = SegmentRequest(
@@ -272,7 +277,7 @@ def oracle_predictor(session: object, timeout: float = 2.0) -> Predictor:
             )
             reply = request(session, oracle_key(f.robot), req, SegmentReply, timeout)  # type: ignore[arg-type]
             out.append(reply.prob.astype(np.float32) / 255.0)
-        return out
+        return out, [None] * len(out)
 
     return predict
 
@@ -282,7 +287,7 @@ def serialised(predictor: Predictor) -> Predictor:
     and a model (its text-embedding cache, a CUDA stream) is not safe to call from both."""
     lock = threading.Lock()
 
-    def predict(frames: list[CameraFrame], prompts: list[str]) -> list[np.ndarray]:
+    def predict(frames: list[CameraFrame], prompts: list[str]) -> Predictions:
         with lock:
             return predictor(frames, prompts)
 
@@ -302,7 +307,7 @@ def answer_segment(
     frame = CameraFrame(
         robot=req.robot or "segment", frame_id=req.frame_id, stamp_ns=req.stamp_ns, image=req.image
     )
-    (prob,) = predictor([frame], [req.prompt])
+    (prob,), (presence,) = predictor([frame], [req.prompt])
     if prob.shape != req.image.shape[:2]:
         raise ContractError(f"the model made a {prob.shape} map for a {req.image.shape} image")
     return SegmentReply(
@@ -314,6 +319,8 @@ def answer_segment(
         segmenter=instance,
         latency_ms=(time.perf_counter() - t0) * 1e3,
         encoding=req.encoding,
+        presence=None if presence is None else presence.probability,
+        presence_threshold=None if presence is None else presence.threshold,
     )
 
 
@@ -467,7 +474,7 @@ def run(args: argparse.Namespace, stop: ShutdownFlag | threading.Event) -> int:
             metrics.batch_size.observe(len(frames))
             t0 = time.perf_counter()
             try:
-                probs = predictor(frames, prompts)
+                probs, judged = predictor(frames, prompts)
             except Exception as exc:  # a refused oracle request, a CUDA error: log, go on
                 metrics.failures.inc()
                 log.warning("segmentation of %d frames failed: %s", len(frames), exc)
@@ -476,7 +483,9 @@ def run(args: argparse.Namespace, stop: ShutdownFlag | threading.Event) -> int:
             infer_s = time.perf_counter() - t0
             metrics.seconds.observe(infer_s)
             done_ns = time.time_ns()
-            for frame, prompt, tid, prob in zip(frames, prompts, tids, probs, strict=True):
+            for frame, prompt, tid, prob, presence in zip(
+                frames, prompts, tids, probs, judged, strict=True
+            ):
                 pub = pubs.get(frame.robot)
                 if pub is None:
                     pub = pubs[frame.robot] = declare_publisher(session, frame.robot, "mask")
@@ -493,6 +502,7 @@ def run(args: argparse.Namespace, stop: ShutdownFlag | threading.Event) -> int:
                             encoding=args.mask_encoding,
                             infer_ms=infer_s * 1e3,
                             batch=len(frames),
+                            presence=presence,
                         )
                     )
                 segmented += 1

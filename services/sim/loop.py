@@ -33,7 +33,7 @@ from numpy.typing import NDArray
 from services.bus.messages import CameraFrame, TaskSpec, TaskStatus
 from services.composer.tracking import ComposerCore
 from services.composer.wire import to_message
-from services.segmenter.masks import mask_frame
+from services.segmenter.masks import Presence, mask_frame
 from services.servo import AnalyticController, ControllerConfig
 from services.servo.controller import Command
 from services.servo.runner import Outputs, RunnerConfig, TaskRunner
@@ -76,16 +76,18 @@ class GroundTruth(Protocol):
     def __call__(self, frame_id: int, prompt: str) -> NDArray[np.uint8]: ...
 
 
+Segmented = NDArray[np.float32] | tuple[NDArray[np.float32], Presence | None]
+"""A probability map, or a map and the model's presence judgement (it travels on the mask)."""
+
+
 class SegmentFn(Protocol):
-    """What the loop needs from a segmenter: a name, its input size, and frame -> probability.
-    ``truth`` is offered to every segmenter; only the oracle reads it."""
+    """What the loop needs from a segmenter: a name, its input size, and frame -> probability
+    (:data:`Segmented`). ``truth`` is offered to every segmenter; only the oracle reads it."""
 
     name: str
     size: tuple[int, int]
 
-    def __call__(
-        self, frame: CameraFrame, prompt: str, truth: GroundTruth
-    ) -> NDArray[np.float32]: ...
+    def __call__(self, frame: CameraFrame, prompt: str, truth: GroundTruth) -> Segmented: ...
 
 
 class OracleSegmenter:
@@ -105,15 +107,20 @@ class OracleSegmenter:
 
 
 class ModelSegmenter:
-    """A :class:`~services.segmenter.inference.Segmenter` answering the prompt per frame."""
+    """A :class:`~services.segmenter.inference.Segmenter` answering the prompt per frame, with
+    its presence judgement when the model has a presence head."""
 
     def __init__(self, segmenter: Any, name: str) -> None:
         self.segmenter = segmenter
         self.name = name
         self.size = tuple(int(v) for v in segmenter.size)
 
-    def __call__(self, frame: CameraFrame, prompt: str, truth: GroundTruth) -> NDArray[np.float32]:
-        return self.segmenter.predict(frame.image, prompt)[0]
+    def __call__(
+        self, frame: CameraFrame, prompt: str, truth: GroundTruth
+    ) -> tuple[NDArray[np.float32], Presence | None]:
+        (prob,), (score,) = self.segmenter.predict_scored(frame.image, prompt)
+        threshold = float(self.segmenter.presence_threshold)
+        return prob, None if score is None else Presence(float(score), threshold)
 
 
 @dataclass
@@ -251,10 +258,12 @@ def run_grasp(
         if not final and active is not None and runner.status(active.task_id) is not None:
             state = runner.status(active.task_id).state  # type: ignore[union-attr]
             if state in ("queued", "probing", "servoing"):
-                prob = segmenter(frame, prompt, plant.oracle_mask)
+                out = segmenter(frame, prompt, plant.oracle_mask)
+                prob, presence = out if isinstance(out, tuple) else (out, None)
                 mask = mask_frame(
                     frame, prob, prompt=prompt, segmenter=instance, frame_id=next(ids),
                     done_ns=sim.advance(1e-6), task_id=spec.task_id, encoding="raw",
+                    presence=presence,
                 )  # fmt: skip
                 comp = composer.compose(mask)
                 cons = to_message(mask, comp, next(ids), sim.advance(1e-6))
