@@ -19,7 +19,8 @@
 # COMPOSE_TEST_FAULTS=0 skips step 4; PROMPTSERVO_DOCKER_SETUP=0 skips the setup (your Docker);
 # PROMPTSERVO_GATEWAY_PORT / PROMPTSERVO_ROUTER_PORT pick the host ports (18000 / 17447);
 # COMPOSE_TEST_TIMEOUT bounds each startup and task, in seconds (300); COMPOSE_TEST_MIN_FREE_GB
-# the free space it needs where Docker keeps its images (8). Prints the seconds of every step;
+# the free space it needs where Docker keeps its images (8); PROMPTSERVO_WHEEL_PORT the loopback
+# port that serves the torch wheel to the build (17480). Prints the seconds of every step;
 # everything it started is removed, pass or fail (images stay: the layer cache).
 set -euo pipefail
 
@@ -156,8 +157,16 @@ start_wheel_server() {
     [[ -n "$torch_wheel" ]] || return 0
     mkdir -p "$tmp/wheels"
     ln -sf "$torch_wheel" "$tmp/wheels/"
-    local port
-    port="$(python3 -c 'import socket; s = socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')"
+    # A fixed port when it is free: the URL is a build argument of the venv's layer, so a port
+    # that changed each run would rebuild the segmenter's 2 GB venv every time.
+    local port="${PROMPTSERVO_WHEEL_PORT:-17480}"
+    # (SO_REUSEADDR, as http.server binds: the last run's connections may linger in TIME_WAIT)
+    if ! python3 -c "import socket, sys; s = socket.socket(); \
+s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1); s.bind(('127.0.0.1', int(sys.argv[1])))" \
+        "$port" 2>/dev/null; then
+        port="$(python3 -c 'import socket; s = socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')"
+        say "port ${PROMPTSERVO_WHEEL_PORT:-17480} is taken: the wheel is served on $port (the segmenter's venv is rebuilt)"
+    fi
     python3 -m http.server --bind 127.0.0.1 --directory "$tmp/wheels" "$port" >"$tmp/wheels.log" 2>&1 &
     wheel_server_pid=$!
     for _ in $(seq 50); do
