@@ -347,6 +347,33 @@ def test_missing_frame_during_out_and_back_probing_holds_the_probe() -> None:
     assert hist[-1].state is S.CONVERGED  # the probe still completes
 
 
+def test_an_out_and_back_probe_that_loses_the_target_at_its_end_is_tried_the_other_way() -> None:
+    # Held at the probe's end, where the map had just gone, the task ended "target lost" while
+    # the target sat in view at the base: now the probe goes the other way, once.
+    A = well_conditioned(6)
+    ctrl = UIBVSController()  # out and back
+    q = np.zeros(3)
+    d = math.radians(5)
+    first = ctrl.step(A @ (q - 0.2), q)
+    np.testing.assert_allclose(first.q_cmd, [d, 0, 0])
+    other = ctrl.step(None, first.q_cmd)  # at the probe's end, the target out of view
+    assert other.state is S.PROBING and "instead" in other.reason
+    np.testing.assert_allclose(other.q_cmd, [-d, 0, 0])
+    again = ctrl.step(None, other.q_cmd)  # lost that way too: hold it, no third try
+    np.testing.assert_allclose(again.q_cmd, other.q_cmd)
+    hist = run(ctrl, lambda q: A @ (q - 0.2), other.q_cmd)
+    assert hist[-1].state is S.CONVERGED, hist[-1].reason
+    np.testing.assert_allclose(ctrl.jacobian, A, atol=1e-9)  # the reversed secant is exact
+    # lost on the way back to the base: nothing to reverse, the return is held
+    ctrl = UIBVSController()
+    out = ctrl.step(A @ (q - 0.2), q).q_cmd
+    back = ctrl.step(A @ (out - 0.2), out)  # measured at the probe's end: moving back
+    assert "moving back" in back.reason
+    held = ctrl.step(None, back.q_cmd)
+    np.testing.assert_allclose(held.q_cmd, back.q_cmd)
+    assert "instead" not in held.reason
+
+
 def test_a_staircase_probe_that_loses_the_target_is_tried_the_other_way_once() -> None:
     A = well_conditioned(6)
     ctrl = UIBVSController(ControllerConfig(probe_return=False))

@@ -61,7 +61,8 @@ class ControllerConfig:
     Jacobian estimation
       ``probe_angle`` 5 deg: exploratory motion per joint (reversed if the limit is closer).
       ``probe_return`` True: move back after every probe, as the reference practice does, and
-      check that the error at the base did not drift between returns (``2n`` steps). False: a
+      check that the error at the base did not drift between returns (``2n`` steps); a probe
+      that loses the target at its end is tried once the other way. False: a
       staircase, each probe starting where the last ended (``n`` steps, each secant measured
       between consecutive frames); it is 2 steps faster, but the view drifts by all ``n``
       probes, and on the bus a drifting view let the composer's blob tracking switch from the

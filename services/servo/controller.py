@@ -146,13 +146,21 @@ class UIBVSController(_ServoCore):
         return self._command(p.target.copy(), q, error_norm=float(np.linalg.norm(p.base_e)))
 
     def _probe_other_way(self, q: np.ndarray) -> Command | None:
-        """A staircase probe that took the target out of view is tried once the other way.
+        """A probe that took the target out of view is tried once the other way.
 
         The secant is still measured from the last pose that saw the target (the probe base),
-        so nothing measured is lost; only the one step spent out of view.
+        so nothing measured is lost; only the one step spent out of view. Out-and-back probing
+        does so only where the probe's own measurement is missing (not on the way back): held
+        at the probe's end, where the map had just gone, the task used to end "target lost"
+        while the target sat in view at the base pose.
         """
         p = self._probe
-        if self.config.probe_return or p is None or p.target is None or p.joint in p.reversed:
+        if p is None or p.target is None or p.joint in p.reversed:
+            return None
+        if self.config.probe_return and (
+            len(p.dqs) != p.joint  # lost on the way back
+            or np.linalg.norm(q - p.target) >= np.linalg.norm(q - p.base_q)  # not there yet
+        ):
             return None
         j = p.joint
         lo, hi = self._limits()
