@@ -347,36 +347,14 @@ def test_missing_frame_during_out_and_back_probing_holds_the_probe() -> None:
     assert hist[-1].state is S.CONVERGED  # the probe still completes
 
 
-def test_an_out_and_back_probe_that_loses_the_target_at_its_end_is_tried_the_other_way() -> None:
-    # Held at the probe's end, where the map had just gone, the task ended "target lost" while
-    # the target sat in view at the base: now the probe goes the other way, once.
+@pytest.mark.parametrize("probe_return", [True, False], ids=["out-and-back", "staircase"])
+def test_a_probe_that_loses_the_target_at_its_end_is_tried_the_other_way_once(
+    probe_return: bool,
+) -> None:
+    # Out and back used to hold the arm at the probe's end, where the map had just gone, until
+    # "target lost", with the target in view at the base; both modes now try the other way.
     A = well_conditioned(6)
-    ctrl = UIBVSController()  # out and back
-    q = np.zeros(3)
-    d = math.radians(5)
-    first = ctrl.step(A @ (q - 0.2), q)
-    np.testing.assert_allclose(first.q_cmd, [d, 0, 0])
-    other = ctrl.step(None, first.q_cmd)  # at the probe's end, the target out of view
-    assert other.state is S.PROBING and "instead" in other.reason
-    np.testing.assert_allclose(other.q_cmd, [-d, 0, 0])
-    again = ctrl.step(None, other.q_cmd)  # lost that way too: hold it, no third try
-    np.testing.assert_allclose(again.q_cmd, other.q_cmd)
-    hist = run(ctrl, lambda q: A @ (q - 0.2), other.q_cmd)
-    assert hist[-1].state is S.CONVERGED, hist[-1].reason
-    np.testing.assert_allclose(ctrl.jacobian, A, atol=1e-9)  # the reversed secant is exact
-    # lost on the way back to the base: nothing to reverse, the return is held
-    ctrl = UIBVSController()
-    out = ctrl.step(A @ (q - 0.2), q).q_cmd
-    back = ctrl.step(A @ (out - 0.2), out)  # measured at the probe's end: moving back
-    assert "moving back" in back.reason
-    held = ctrl.step(None, back.q_cmd)
-    np.testing.assert_allclose(held.q_cmd, back.q_cmd)
-    assert "instead" not in held.reason
-
-
-def test_a_staircase_probe_that_loses_the_target_is_tried_the_other_way_once() -> None:
-    A = well_conditioned(6)
-    ctrl = UIBVSController(ControllerConfig(probe_return=False))
+    ctrl = UIBVSController(ControllerConfig(probe_return=probe_return))
     q = np.zeros(3)
     d = math.radians(5)
     first = ctrl.step(A @ (q - 0.2), q)
@@ -390,6 +368,17 @@ def test_a_staircase_probe_that_loses_the_target_is_tried_the_other_way_once() -
     assert hist[-1].state is S.CONVERGED, hist[-1].reason
     # the secant of joint 1 spans the base (last seen) to the reversed probe: J is exact
     np.testing.assert_allclose(ctrl.jacobian, A, atol=1e-9)
+
+
+def test_an_out_and_back_probe_lost_on_its_way_back_holds_the_return() -> None:
+    A = well_conditioned(6)
+    ctrl = UIBVSController()
+    out = ctrl.step(A @ (np.zeros(3) - 0.2), np.zeros(3)).q_cmd
+    back = ctrl.step(A @ (out - 0.2), out)  # measured at the probe's end: moving back
+    assert "moving back" in back.reason
+    held = ctrl.step(None, back.q_cmd)  # nothing to reverse
+    np.testing.assert_allclose(held.q_cmd, back.q_cmd)
+    assert "instead" not in held.reason
 
 
 def test_error_jump_is_target_lost() -> None:
