@@ -20,10 +20,6 @@ class Presence(NamedTuple):
     probability: float
     threshold: float
 
-    @property
-    def absent(self) -> bool:
-        return self.probability < self.threshold
-
 
 def quantise(prob: np.ndarray) -> np.ndarray:
     """A [0, 1] probability map as uint8 ×255 (what travels); NaN counts as 0."""
