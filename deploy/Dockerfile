@@ -47,12 +47,14 @@ ENV PATH=/opt/venv/bin:$PATH \
     PROMPTSERVO_HEALTHCHECK_URL=${HEALTHCHECK_URL}
 RUN useradd --create-home --uid 10001 --user-group promptservo \
     && install -d -o promptservo -g promptservo /data
-# pyproject.toml alone resolves the extra, so this layer is rebuilt only when it changes. The
+# pyproject.toml alone resolves the extra, so this layer is rebuilt only when it changes (the
+# README it names is an empty stand-in: an edit of the real one rebuilt every venv). The
 # project itself is not installed: its source is copied below, on PYTHONPATH.
 # The segmenter's torchvision (open_clip needs it) is PyPI's CUDA build even on CPU torch:
 # deploy/base/patch_torchvision.py makes it importable there (see that file).
-COPY pyproject.toml README.md deploy/base/patch_torchvision.py /tmp/build/
+COPY pyproject.toml deploy/base/patch_torchvision.py /tmp/build/
 RUN cd /tmp/build \
+    && touch README.md \
     && python -m venv /opt/venv \
     && export PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1 \
     && /opt/venv/bin/pip install ${TORCH_FIND_LINKS:+--find-links "$TORCH_FIND_LINKS"} \

@@ -657,6 +657,9 @@ def test_the_virtual_environment_is_stored_once_and_no_layer_holds_a_wheel() -> 
     assert any("python -m venv /opt/venv" in r for r in runs), "the venv is made in the image"
     assert not any("/opt/venv" in c for c in df.all("COPY")), "no stage copies a venv"
     assert not any("wheels" in c or c.endswith(".whl") for c in df.context_sources())
+    # the README pyproject names is a stand-in: an edit of the real one rebuilt every venv
+    assert "README.md" not in df.context_sources() and "pyproject.toml" in df.context_sources()
+    assert any("touch README.md" in r and "pip install" in r for r in runs)
     starts = [i for i, (kw, _) in enumerate(df.instructions) if kw == "FROM"]
     for a, b in zip(starts, [*starts[1:], len(df.instructions)], strict=True):
         labels = [rest for kw, rest in df.instructions[a:b] if kw == "LABEL"]
