@@ -4,13 +4,14 @@ presence judgement that travels with it. Pure numpy."""
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from collections.abc import Sequence
+from typing import Any, NamedTuple
 
 import numpy as np
 
 from services.bus.messages import CameraFrame, MaskFrame
 
-__all__ = ["Presence", "mask_frame", "quantise"]
+__all__ = ["Presence", "mask_frame", "predict_judged", "quantise"]
 
 
 class Presence(NamedTuple):
@@ -19,6 +20,17 @@ class Presence(NamedTuple):
 
     probability: float
     threshold: float
+
+
+def predict_judged(
+    segmenter: Any, images: Sequence[np.ndarray], prompts: Sequence[str]
+) -> tuple[list[np.ndarray], list[Presence | None]]:
+    """A :class:`~services.segmenter.inference.Segmenter`'s maps and each prompt's
+    :class:`Presence` (None for a model without a presence head): what the segmenter service
+    and the sim's loop both send on the mask."""
+    probs, scores = segmenter.predict_scored(list(images), list(prompts))
+    threshold = float(segmenter.presence_threshold)
+    return probs, [None if p is None else Presence(float(p), threshold) for p in scores]
 
 
 def quantise(prob: np.ndarray) -> np.ndarray:

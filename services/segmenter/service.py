@@ -73,7 +73,7 @@ from services.bus.runtime import (
     request,
 )
 from services.bus.session import BusSettings, add_bus_arguments, open_session
-from services.segmenter.masks import Presence, mask_frame
+from services.segmenter.masks import Presence, mask_frame, predict_judged
 
 __all__ = [
     "SERVICE",
@@ -252,9 +252,7 @@ def model_predictor(checkpoint: str | None, device: str, batch_size: int) -> Pre
     log.info("model %s loaded on %s (input %s)", path, device, seg.size)
 
     def predict(frames: list[CameraFrame], prompts: list[str]) -> Predictions:
-        probs, scores = seg.predict_scored([f.image for f in frames], prompts)
-        threshold = seg.presence_threshold
-        return probs, [None if p is None else Presence(p, threshold) for p in scores]
+        return predict_judged(seg, [f.image for f in frames], prompts)
 
     return predict
 

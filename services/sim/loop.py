@@ -33,7 +33,7 @@ from numpy.typing import NDArray
 from services.bus.messages import CameraFrame, TaskSpec, TaskStatus
 from services.composer.tracking import ComposerCore
 from services.composer.wire import to_message
-from services.segmenter.masks import Presence, mask_frame
+from services.segmenter.masks import Presence, mask_frame, predict_judged
 from services.servo import AnalyticController, ControllerConfig
 from services.servo.controller import Command
 from services.servo.runner import Outputs, RunnerConfig, TaskRunner
@@ -118,9 +118,8 @@ class ModelSegmenter:
     def __call__(
         self, frame: CameraFrame, prompt: str, truth: GroundTruth
     ) -> tuple[NDArray[np.float32], Presence | None]:
-        (prob,), (score,) = self.segmenter.predict_scored(frame.image, prompt)
-        threshold = float(self.segmenter.presence_threshold)
-        return prob, None if score is None else Presence(float(score), threshold)
+        (prob,), (presence,) = predict_judged(self.segmenter, [frame.image], [prompt])
+        return prob, presence
 
 
 @dataclass
