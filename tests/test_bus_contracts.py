@@ -41,6 +41,7 @@ from services.bus.messages import (
     decode_png,
     encode,
     encode_png,
+    judged_absent,
     peek,
 )
 from services.bus.runtime import (
@@ -348,6 +349,8 @@ def test_presence_travels_with_the_mask_and_says_why_a_map_is_empty() -> None:
     assert why == "the segmenter judged 'the yellow banana' not in view (presence 0.041 < 0.138)"
     assert absence_reason(SAMPLES["mask-raw"]) is None  # no presence head: nothing judged
     assert absence_reason(mask(presence=0.138, presence_threshold=0.138)) is None  # at: present
+    assert judged_absent(back) and not judged_absent(SAMPLES["mask-raw"])
+    assert not judged_absent(mask(presence=0.138, presence_threshold=0.138))
     reply = decode(encode(SAMPLES["segment-reply-judged"]), SegmentReply)
     assert absence_reason(reply) is None and reply.presence == 0.5
     assert "not in view" in (absence_reason(mask(presence=0.0, presence_threshold=1.0)) or "")

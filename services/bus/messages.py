@@ -96,6 +96,7 @@ __all__ = [
     "decode_png",
     "encode",
     "encode_png",
+    "judged_absent",
     "peek",
 ]
 
@@ -285,12 +286,19 @@ def _presence(msg: MaskFrame | SegmentReply, owner: str) -> None:
         )
 
 
-def absence_reason(msg: MaskFrame | SegmentReply) -> str | None:
-    """Why the map is empty when the model judged the prompt's referent not in view (its
-    presence below the threshold), in words a person can act on; None otherwise."""
+def judged_absent(msg: MaskFrame | SegmentReply) -> bool:
+    """Whether the model judged the prompt's referent not in view: its presence below the
+    threshold, where the segmenter emptied the map (False without a judgement)."""
     p, t = msg.presence, msg.presence_threshold
-    if p is None or t is None or p >= t:
+    return p is not None and t is not None and p < t
+
+
+def absence_reason(msg: MaskFrame | SegmentReply) -> str | None:
+    """Why the map is empty when the model judged the prompt's referent not in view, in words
+    a person can act on; None otherwise (:func:`judged_absent`)."""
+    if not judged_absent(msg):
         return None
+    p, t = msg.presence, msg.presence_threshold
     return f"the segmenter judged {msg.prompt!r} not in view (presence {p:.3f} < {t:.3f})"
 
 

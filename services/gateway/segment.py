@@ -28,7 +28,7 @@ from fastapi.exceptions import RequestValidationError
 from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from services.bus.messages import ContractError, SegmentRequest, encode_png
+from services.bus.messages import ContractError, SegmentRequest, encode_png, judged_absent
 from services.gateway.bus import (
     GatewayBus,
     SegmentError,
@@ -175,8 +175,7 @@ def segment_image(
         # head): below the threshold the mask is empty, and X-Presence-Verdict says so
         headers["X-Presence"] = f"{reply.presence:.4f}"
         headers["X-Presence-Threshold"] = f"{reply.presence_threshold:.4f}"
-        present = reply.presence >= reply.presence_threshold
-        headers["X-Presence-Verdict"] = "present" if present else "absent"
+        headers["X-Presence-Verdict"] = "absent" if judged_absent(reply) else "present"
     return encode_png(reply.prob), headers
 
 

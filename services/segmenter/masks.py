@@ -11,7 +11,7 @@ import numpy as np
 
 from services.bus.messages import CameraFrame, MaskFrame
 
-__all__ = ["Presence", "mask_frame", "predict_judged", "quantise"]
+__all__ = ["Presence", "mask_frame", "predict_judged", "presence_fields", "quantise"]
 
 
 class Presence(NamedTuple):
@@ -20,6 +20,14 @@ class Presence(NamedTuple):
 
     probability: float
     threshold: float
+
+
+def presence_fields(presence: Presence | None) -> dict[str, float | None]:
+    """``presence`` and ``presence_threshold`` of a :class:`MaskFrame` or a ``SegmentReply``
+    (both None for a model without a presence head)."""
+    if presence is None:
+        return {"presence": None, "presence_threshold": None}
+    return {"presence": presence.probability, "presence_threshold": presence.threshold}
 
 
 def predict_judged(
@@ -70,6 +78,5 @@ def mask_frame(
         encoding=encoding,  # type: ignore[arg-type]
         infer_ms=infer_ms,
         batch=batch,
-        presence=None if presence is None else presence.probability,
-        presence_threshold=None if presence is None else presence.threshold,
+        **presence_fields(presence),
     )

@@ -73,7 +73,7 @@ from services.bus.runtime import (
     request,
 )
 from services.bus.session import BusSettings, add_bus_arguments, open_session
-from services.segmenter.masks import Presence, mask_frame, predict_judged
+from services.segmenter.masks import Presence, mask_frame, predict_judged, presence_fields
 
 __all__ = [
     "SERVICE",
@@ -317,8 +317,7 @@ def answer_segment(
         segmenter=instance,
         latency_ms=(time.perf_counter() - t0) * 1e3,
         encoding=req.encoding,
-        presence=None if presence is None else presence.probability,
-        presence_threshold=None if presence is None else presence.threshold,
+        **presence_fields(presence),
     )
 
 
