@@ -225,6 +225,14 @@ def _register_train(sub: argparse._SubParsersAction) -> None:
         action="store_true",
         help="hold the image tower fixed (with --finetune only the text tower trains)",
     )
+    p.add_argument(
+        "--align-weight",
+        type=float,
+        default=0.0,
+        metavar="W",
+        help="add W x a token-text alignment loss: each prompt's mask supervises the image "
+        "tower's last-tap tokens directly, LSeg-style; a training-only head, not exported (0)",
+    )
     p.set_defaults(func=_train)
 
 

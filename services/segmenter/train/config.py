@@ -58,6 +58,8 @@ class TrainConfig:
     prompts_per_view: int = 1
     #: Hold the image tower fixed (with --finetune: only the text tower trains in the backbone).
     freeze_image: bool = False
+    #: Weight of the token-text alignment loss on the image tower's last tap (0: off).
+    align_weight: float = 0.0
 
     def __post_init__(self) -> None:
         checks = [
@@ -74,6 +76,10 @@ class TrainConfig:
             (self.seed >= 0, f"--seed must be >= 0, got {self.seed}"),
             (self.text_warmup >= 0, f"--text-warmup must be >= 0, got {self.text_warmup}"),
             (self.text_warmup_lr > 0, f"--text-warmup-lr must be > 0, got {self.text_warmup_lr}"),
+            (
+                self.align_weight >= 0 and self.align_weight == self.align_weight,
+                f"--align-weight must be a number >= 0, got {self.align_weight}",
+            ),
             (
                 self.prompts_per_view >= 1,
                 f"--prompts-per-view must be >= 1, got {self.prompts_per_view}",

@@ -7,7 +7,7 @@ import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
-LOSS_KEYS: tuple[str, ...] = ("loss", "fused", "bce", "ssim", "iou")
+LOSS_KEYS: tuple[str, ...] = ("loss", "fused", "bce", "ssim", "iou", "align")
 VAL_KEYS: tuple[str, ...] = ("val_mae", "val_sm", "val_wfm", "val_maxf")
 COLUMNS: tuple[str, ...] = ("step", *LOSS_KEYS, "lr", "samples_per_s", "elapsed_s", *VAL_KEYS)
 

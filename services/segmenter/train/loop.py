@@ -62,24 +62,34 @@ class LogitsModule(nn.Module):
     With K times more prompts than images (dense supervision: image i's prompts are rows
     i*K .. i*K+K-1), the image tower runs once per image and its tapped tokens are repeated for
     the K prompts; the decoder then runs B*K times. Equal to K separate forwards (tested).
+    With an ``align`` head, ``forward(..., with_align=True)`` also returns its (B, K, N) logits
+    on the last tap's tokens (:mod:`services.segmenter.train.align`).
     """
 
-    def __init__(self, model: nn.Module) -> None:
+    def __init__(self, model: nn.Module, align: nn.Module | None = None) -> None:
         super().__init__()
         self.model = model
+        self.align = align
 
-    def forward(self, images: torch.Tensor, tokens: torch.Tensor) -> list[torch.Tensor]:
+    def forward(self, images: torch.Tensor, tokens: torch.Tensor, with_align: bool = False) -> Any:
         b, n = images.shape[0], tokens.shape[0]
-        if n == b:
-            return self.model.forward_logits(images, tokens)
         if n % b:
             raise ValueError(f"{n} prompts for {b} images: need a whole number per image")
+        if with_align and self.align is None:
+            raise ValueError("with_align=True needs an align head")
+        if n == b and not with_align:
+            return self.model.forward_logits(images, tokens)
         k = n // b
         m = self.model
         grid = m.backbone.grid_for(images.shape[2], images.shape[3])
-        feats = [f.repeat_interleave(k, 0) for f in m.backbone.forward_tokens(images, m.taps)]
+        feats = m.backbone.forward_tokens(images, m.taps)
         text = m.encode_text(tokens)
-        return m.decode(images.repeat_interleave(k, 0), feats, grid, text)
+        aligned = self.align(feats[-1][:, 1:], text.view(b, k, -1)) if with_align else None
+        if k > 1:
+            feats = [f.repeat_interleave(k, 0) for f in feats]
+            images = images.repeat_interleave(k, 0)
+        logits = m.decode(images, feats, grid, text)
+        return (logits, aligned) if with_align else logits
 
 
 def seed_everything(seed: int) -> None:
@@ -157,6 +167,12 @@ def build_datasets(cfg: TrainConfig, info: D.DistInfo) -> tuple[Any, Any | None]
     return train, val
 
 
+def aligned_grid(net: nn.Module, images: torch.Tensor) -> tuple[int, int]:
+    """The token grid of ``images`` for a (possibly DDP-wrapped) :class:`LogitsModule`."""
+    inner = getattr(net, "module", net)
+    return tuple(inner.model.backbone.grid_for(images.shape[2], images.shape[3]))
+
+
 def accumulate_gradients(
     net: nn.Module,
     criterion: nn.Module,
@@ -165,13 +181,15 @@ def accumulate_gradients(
     dtype: torch.dtype | None = None,
     scaler: torch.amp.GradScaler | None = None,
     distributed: bool = False,
+    align_weight: float = 0.0,
 ) -> dict[str, float]:
     """Forward/backward ``K`` micro-batches into ``.grad`` as the gradient of their mean loss.
 
     Each loss is divided by K, so the accumulated gradient equals that of one batch made of
     all K (the losses are batch means and the models have no batch statistics). Under DDP the
     all-reduce runs only on the last micro-batch (``no_sync`` before). Returns the mean of
-    the loss components over the micro-batches.
+    the loss components over the micro-batches. ``align_weight > 0`` adds that times the
+    token-text alignment loss (``net`` needs an align head); it is logged as ``align``.
     """
     k = len(micro_batches)
     sums: dict[str, float] = {}
@@ -183,8 +201,16 @@ def accumulate_gradients(
         ctx = net.no_sync() if distributed and not last else contextlib.nullcontext()
         with ctx:
             with torch.autocast(device.type, dtype=dtype, enabled=dtype is not None):
-                logits = net(images, tokens)
+                out = net(images, tokens, with_align=True) if align_weight else net(images, tokens)
+            logits, aligned = out if align_weight else (out, None)
             loss, parts = criterion(logits, masks)
+            if aligned is not None:
+                from services.segmenter.train.align import alignment_loss, token_targets
+
+                targets = token_targets(masks, aligned_grid(net, images), batch.per_view)
+                aux = alignment_loss(aligned, targets)
+                loss = loss + align_weight * aux
+                parts = {**parts, "loss": loss.detach(), "align": aux.detach()}
             scaled = loss / k
             (scaler.scale(scaled) if scaler is not None else scaled).backward()
         for name, v in parts.items():
@@ -284,11 +310,17 @@ def train(
         prompts_per_view=cfg.prompts_per_view,
     )
     criterion = HybridLoss(mode=cfg.loss).to(device)
-    optimizer = make_optimizer(model.parameters(), cfg.lr, cfg.weight_decay)
+    align = None
+    if cfg.align_weight:
+        from services.segmenter.train.align import TokenTextAlign
+
+        align = TokenTextAlign(model.backbone.width, model.backbone.embed_dim).to(device)
+    params = [*model.parameters(), *(align.parameters() if align is not None else ())]
+    optimizer = make_optimizer(params, cfg.lr, cfg.weight_decay)
     scheduler = make_scheduler(optimizer, cfg.steps, cfg.lr, cfg.lr_min, cfg.warmup)
     scaler = torch.amp.GradScaler(device.type, enabled=dtype == torch.float16)
     # The backbone's final LN/projection and the CLIP logit scale never reach the loss.
-    net = D.wrap(LogitsModule(model), device, info, find_unused=cfg.finetune)
+    net = D.wrap(LogitsModule(model, align), device, info, find_unused=cfg.finetune)
 
     start = 0
     resumed_from = None
@@ -302,7 +334,7 @@ def train(
             state = torch.load(path, map_location="cpu", weights_only=False)
             saved = TrainConfig.from_dict(state["train_config"])
             fixed = ["model", "backbone", "batch_size", "accum", "lr", "lr_min", "warmup"]
-            fixed.append("prompts_per_view")
+            fixed += ["prompts_per_view", "align_weight"]
             if not cfg.reschedule:
                 fixed.append("steps")
             for key in fixed:
@@ -320,6 +352,8 @@ def train(
                     f"{info.world_size}; the sample order would differ"
                 )
             model.load_state_dict(state["model"])
+            if align is not None:
+                align.load_state_dict(state["align"])
             optimizer.load_state_dict(state["optimizer"])
             scheduler.load_state_dict(state["scheduler"])
             scaler.load_state_dict(state["scaler"])
@@ -386,6 +420,8 @@ def train(
             "train_config": cfg.to_dict(),
             "history": history,
         }
+        if align is not None:
+            state["align"] = align.state_dict()
         path = state_dir / f"step_{step:08d}.pt"
         torch.save(state, path.with_suffix(".tmp"))
         path.with_suffix(".tmp").replace(path)
@@ -435,7 +471,14 @@ def train(
             lr = optimizer.param_groups[0]["lr"]
             micro_batches = [next(batches) for _ in range(cfg.accum)]
             step_sums = accumulate_gradients(
-                net, criterion, micro_batches, device, dtype, scaler, distributed=info.enabled
+                net,
+                criterion,
+                micro_batches,
+                device,
+                dtype,
+                scaler,
+                distributed=info.enabled,
+                align_weight=cfg.align_weight,
             )
             window_n += sum(b.images.shape[0] for b in micro_batches) * info.world_size
             if not all(np.isfinite(v) for v in step_sums.values()):
@@ -572,6 +615,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         freeze_text=getattr(args, "freeze_text", False),
         prompts_per_view=getattr(args, "prompts_per_view", 1),
         freeze_image=getattr(args, "freeze_image", False),
+        align_weight=getattr(args, "align_weight", 0.0),
     )
 
 
