@@ -10,7 +10,8 @@ the task succeeded, 1 when it ended otherwise or a wait ran out, 2 on bad argume
 same topology started as local processes. Standard library only: it runs on any host with
 Python 3.9+, nothing of promptservo installed.
 
-The default prompt names the banana of the compose file's sim scene (``--scene seed:19``, whose start view shows a yellow banana).
+The default prompt names the banana of the compose file's sim scene (``--scene seed:19``,
+whose start view shows a yellow banana).
 """
 
 from __future__ import annotations

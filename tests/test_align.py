@@ -125,22 +125,37 @@ def test_training_with_alignment_logs_it_resumes_exactly_and_exports_without_the
 
 
 def test_alignment_alone_learns_which_tokens_a_prompt_means(tmp_path: Path) -> None:
-    """On the two-squares views the alignment loss must fall well below its start."""
+    """On the two-squares views the head must learn where each prompt's square is, not only
+    the mean coverage (a bias alone would also lower the loss)."""
     data = GroupedSquares(4)
     cfg = tiny_config(
         tmp_path,
-        steps=30,
+        steps=40,
         lr=3e-3,
         lr_min=1e-3,
         prompts_per_view=2,
         batch_size=4,
         align_weight=1.0,
         augment=False,
-        save_every=0,
+        save_every=40,
     )
-    train(cfg, train_data=data)
+    model = train(cfg, train_data=data)["model"].eval()
     align = [r["align"] for r in read_log(Path(cfg.out) / "log.csv")]
     assert np.mean(align[-3:]) < 0.7 * np.mean(align[:3])
+    head = TokenTextAlign(model.backbone.width, model.backbone.embed_dim)
+    state = torch.load(Path(cfg.out) / "state" / "latest.pt", weights_only=False)
+    head.load_state_dict(state["align"])
+    mcfg = model.config
+    kw = dict(size=32, mean=mcfg.mean, std=mcfg.std, tokenizer=Tokenizer(16), augment=None)
+    batch = collate([SegmentationDataset(data, prompts_per_view=2, **kw)[i] for i in range(4)])
+    with torch.no_grad():
+        _, logits = LogitsModule(model, head)(batch.images, batch.tokens, with_align=True)
+    targets = token_targets(batch.masks, model.backbone.grid_for(32, 32), 2)
+    corr = torch.corrcoef(torch.stack([logits.flatten(), targets.flatten()]))[0, 1]
+    assert corr > 0.5
+    # Where the red square covers more than the blue, the red prompt scores higher, and back.
+    own = (logits[:, 0] - logits[:, 1]) * (targets[:, 0] - targets[:, 1])
+    assert own.sum() > 0
 
 
 @pytest.mark.parametrize("weight", [-1.0, float("nan")])
@@ -153,3 +168,23 @@ def test_plain_square_views_still_train_without_the_head(tmp_path: Path) -> None
     cfg = tiny_config(tmp_path, steps=2, save_every=0)
     train(cfg, train_data=square_samples(4))
     assert "align" not in read_log(Path(cfg.out) / "log.csv")[-1]
+
+
+def test_the_bench_reference_losses_are_the_constant_and_the_perfect_predictions() -> None:
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[1] / "bench" / "align_floor.py"
+    spec = importlib.util.spec_from_file_location("align_floor", path)
+    assert spec is not None and spec.loader is not None
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    t = torch.tensor([0.0, 0.0, 1.0, 0.5])
+    p, constant, perfect = bench.reference_losses(t)
+    assert p == pytest.approx(0.375)
+    by_hand = -(1.5 * math.log(0.375) + 2.5 * math.log(0.625)) / 4
+    assert constant == pytest.approx(by_hand)
+    assert perfect == pytest.approx(math.log(2) / 4)  # only the half-covered cell is uncertain
+    # A logged loss at the constant closes none of the gap; the perfect one all of it.
+    assert constant > perfect
+    with pytest.raises(ValueError, match="coverage"):
+        bench.reference_losses(torch.zeros(4))
