@@ -4,7 +4,6 @@ training (the image tower gets its gradient, resume is exact, the export leaves 
 from __future__ import annotations
 
 import math
-import os
 from pathlib import Path
 
 import numpy as np
@@ -19,7 +18,7 @@ from services.segmenter.train import TrainConfig
 from services.segmenter.train.align import TokenTextAlign, alignment_loss, token_targets
 from services.segmenter.train.curves import read_log
 from services.segmenter.train.loop import LogitsModule, Tokenizer, accumulate_gradients, train
-from tests.test_train import GroupedSquares, square_samples, tiny_config
+from tests.test_train import GroupedSquares, square_samples, straight_and_resumed, tiny_config
 
 
 def test_targets_are_each_token_cells_covered_fraction_in_row_major_order() -> None:
@@ -97,16 +96,7 @@ def test_training_with_alignment_logs_it_resumes_exactly_and_exports_without_the
 ) -> None:
     data = GroupedSquares(6)
     kw = dict(steps=4, save_every=2, prompts_per_view=2, batch_size=2, align_weight=0.5)
-    straight = tiny_config(tmp_path / "a", **kw)
-    train(straight, train_data=data)
-    cut = tiny_config(tmp_path / "b", **kw)
-    train(cut, train_data=data)
-    # Pretend the run died after step 2: only the step-2 state is left.
-    states = Path(cut.out) / "state"
-    (states / "step_00000004.pt").unlink()
-    (states / "latest.pt").unlink()
-    os.link(states / "step_00000002.pt", states / "latest.pt")
-    summary = train(cut.replace(resume=True), train_data=data)
+    straight, cut, summary = straight_and_resumed(tmp_path, data, **kw)
     assert summary["start"] == 2
     state = torch.load(Path(cut.out) / "state" / "latest.pt", weights_only=False)
     ref = torch.load(Path(straight.out) / "state" / "latest.pt", weights_only=False)

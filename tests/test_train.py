@@ -98,6 +98,27 @@ def test_loss_decreases_on_a_fixed_batch(tmp_path: Path) -> None:
     assert np.mean(losses[-3:]) < 0.9 * np.mean(losses[:3])
 
 
+def rewind(out: Path, to: int, last: int) -> None:
+    """Pretend the run in ``out`` died after step ``to``: only that step's state is left."""
+    state = out / "state"
+    (state / f"step_{last:08d}.pt").unlink()
+    (state / "latest.pt").unlink()
+    os.link(state / f"step_{to:08d}.pt", state / "latest.pt")
+
+
+def straight_and_resumed(
+    tmp_path: Path, data: object, **kw: object
+) -> tuple[TrainConfig, TrainConfig, dict]:
+    """Train ``kw``'s 4-step recipe straight through, and again cut after step 2 and resumed;
+    returns both configs and the resumed run's summary."""
+    straight = tiny_config(tmp_path / "a", **kw)
+    train(straight, train_data=data)
+    interrupted = tiny_config(tmp_path / "b", **kw)
+    train(interrupted, train_data=data)
+    rewind(Path(interrupted.out), to=2, last=4)
+    return straight, interrupted, train(interrupted.replace(resume=True), train_data=data)
+
+
 def _weights(folder: Path) -> dict[str, torch.Tensor]:
     return load_file(str(folder / "model.safetensors"))
 
@@ -106,16 +127,7 @@ def test_resume_continues_exactly_and_writes_log_curve_and_checkpoint(tmp_path: 
     data = square_samples(12)
     # clipseg has dropout: an exact resume needs the RNG state back, not only the weights.
     kw = dict(model="clipseg", steps=4, save_every=2)
-    straight = tiny_config(tmp_path / "a", **kw)
-    train(straight, train_data=data)
-    interrupted = tiny_config(tmp_path / "b", **kw)
-    train(interrupted, train_data=data)
-    state = Path(interrupted.out) / "state"
-    # Pretend the run died after step 2: only the step-2 state is left.
-    (state / "step_00000004.pt").unlink()
-    (state / "latest.pt").unlink()
-    os.link(state / "step_00000002.pt", state / "latest.pt")
-    summary = train(interrupted.replace(resume=True), train_data=data)
+    straight, interrupted, summary = straight_and_resumed(tmp_path, data, **kw)
     assert summary["start"] == 2 and summary["resumed_from"].endswith("latest.pt")
     a, b = _weights(Path(straight.out)), _weights(Path(interrupted.out))
     assert a.keys() == b.keys()
