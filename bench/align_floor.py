@@ -30,15 +30,18 @@ import torch
 
 
 def reference_losses(targets: torch.Tensor) -> tuple[float, float, float]:
-    """(mean coverage, constant-prediction BCE, perfect-prediction BCE) of soft targets."""
+    """(mean coverage, constant-prediction BCE, perfect-prediction BCE) of soft targets, each
+    BCE the training loss itself (:func:`alignment_loss`) on the logits of those predictions."""
+    from services.segmenter.train.align import alignment_loss
+
     t = targets.double().flatten()
     p = float(t.mean())
     if not 0.0 < p < 1.0:
         raise ValueError(f"mean coverage {p}: need some covered and some uncovered cells")
-    constant = float(-(t * math.log(p) + (1 - t) * math.log(1 - p)).mean())
-    eps = 1e-12
-    entropy = -(t * (t + eps).log() + (1 - t) * (1 - t + eps).log())
-    return p, constant, float(entropy.mean())
+    constant = alignment_loss(torch.full_like(t, math.log(p / (1 - p))), t)
+    # logit(0) = -inf: clamped where the loss no longer moves (log1p(e^-40) ~ 4e-18).
+    perfect = alignment_loss(torch.logit(t).clamp(-40.0, 40.0), t)
+    return p, float(constant), float(perfect)
 
 
 def last_align(run: Path, rows: int = 10) -> float:

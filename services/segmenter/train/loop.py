@@ -36,6 +36,7 @@ from torch import nn
 from torch.utils.data import DataLoader
 
 from services.segmenter.train import distributed as D
+from services.segmenter.train.align import TokenTextAlign, alignment_loss, token_targets
 from services.segmenter.train.config import TrainConfig
 from services.segmenter.train.curves import CSVLog, plot_curves, read_log
 from services.segmenter.train.sampling import EpochIndexed, StepBatchSampler
@@ -201,12 +202,12 @@ def accumulate_gradients(
         ctx = net.no_sync() if distributed and not last else contextlib.nullcontext()
         with ctx:
             with torch.autocast(device.type, dtype=dtype, enabled=dtype is not None):
-                out = net(images, tokens, with_align=True) if align_weight else net(images, tokens)
-            logits, aligned = out if align_weight else (out, None)
+                if align_weight:
+                    logits, aligned = net(images, tokens, with_align=True)
+                else:
+                    logits, aligned = net(images, tokens), None
             loss, parts = criterion(logits, masks)
             if aligned is not None:
-                from services.segmenter.train.align import alignment_loss, token_targets
-
                 targets = token_targets(masks, aligned_grid(net, images), batch.per_view)
                 aux = alignment_loss(aligned, targets)
                 loss = loss + align_weight * aux
@@ -312,8 +313,6 @@ def train(
     criterion = HybridLoss(mode=cfg.loss).to(device)
     align = None
     if cfg.align_weight:
-        from services.segmenter.train.align import TokenTextAlign
-
         align = TokenTextAlign(model.backbone.width, model.backbone.embed_dim).to(device)
     params = [*model.parameters(), *(align.parameters() if align is not None else ())]
     optimizer = make_optimizer(params, cfg.lr, cfg.weight_decay)
